@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import os
 import statistics
 import sys
 import time
@@ -40,12 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from robotics_transformer import configs, models  # noqa: E402
-from robotics_transformer.configs.training import optimizer_config  # noqa: E402
-from robotics_transformer.sequence_agent import sequence_agent as agent_lib  # noqa: E402
-from robotics_transformer.sequence_agent import train_state as train_state_lib  # noqa: E402
+from robotics_transformer import configs, models
+from robotics_transformer.configs.training import optimizer_config
+from robotics_transformer.sequence_agent import sequence_agent as agent_lib
+from robotics_transformer.sequence_agent import train_state as train_state_lib
 
 # Dense peak TFLOP/s per device kind substring: (bfloat16, float32 via TF32 tensor cores).
 PEAKS = {"H100": (989.4, 494.7), "H200": (989.4, 494.7), "A100": (312.0, 156.0)}
@@ -63,6 +60,7 @@ class Row:
   peak_tflops: float = float("nan")
   program_gib: float = float("nan")
   device_peak_gib: float = float("nan")
+  compile_s: float = float("nan")
 
 
 def synthetic_batch(network, model_cfg, batch: int, rng: np.random.Generator) -> dict:
@@ -116,7 +114,9 @@ def measure(config_name: str, image: tuple[int, int], dtype: str, batch: int, st
     state = jax.jit(lambda r: agent.init_state(models.init_variables(network, m, r), r))(
         jax.random.PRNGKey(0))
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
+    compile_start = time.perf_counter()
     compiled = jax.jit(agent.train_step).lower(state, data).compile()
+    row.compile_s = time.perf_counter() - compile_start
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", float("nan")))
@@ -202,7 +202,7 @@ def main() -> None:
       row = measure(args.config, image, dtype, batch, args.steps, args.warmup,
                     args.peak_tflops)
       rows.append(row)
-      print(table([row]).splitlines()[-1], flush=True)
+      print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")
   print("\n" + text)
