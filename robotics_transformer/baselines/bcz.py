@@ -114,14 +114,7 @@ class BCZNetwork(nn.Module):
       raise ValueError(f"actions have leading shape {labels.shape[:2]}, observations "
                        f"{images.shape[:2]}")
     head = self._head(images, observations["natural_language_embedding"], train)
-    predicted = codec.decode(head)
-    return {
-        "action_loss": codec.loss(head, actions),
-        "actions": jax.tree_util.tree_map(lambda x: x[:, -1], predicted),
-        "action_mean": head["mean"],
-        "action_labels": labels,
-        "predicted_tokens": tokenizer.tokenize(predicted),
-    }
+    return codec.training_outputs(head, actions, labels, tokenizer)
 
   def infer_step(self, observation: Mapping[str, jax.Array], state: dict[str, jax.Array]
                  ) -> tuple[dict[str, jax.Array], dict[str, jax.Array], dict[str, jax.Array]]:

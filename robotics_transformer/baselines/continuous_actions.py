@@ -121,6 +121,24 @@ class ContinuousActions:
     return total / self.num_terms
 
 
+  def training_outputs(self, head: Mapping[str, jax.Array], actions: Mapping[str, jax.Array],
+                       labels: jax.Array, tokenizer) -> dict[str, jax.Array]:
+    """The network-output dict of a continuous model (TransformerNetwork's contract).
+
+    ``head``: head outputs over [B, T]; ``labels``: RT-1 tokens of ``actions``;
+    ``tokenizer``: the RT-1 tokenizer that tokenizes the prediction, so token-accuracy metrics
+    compare with the token models.
+    """
+    predicted = self.decode(head)
+    return {
+        "action_loss": self.loss(head, actions),
+        "actions": jax.tree_util.tree_map(lambda x: x[:, -1], predicted),
+        "action_mean": head["mean"],
+        "action_labels": labels,
+        "predicted_tokens": tokenizer.tokenize(predicted),
+    }
+
+
 class ContinuousActionHead(nn.Module):
   """Features [..., F] -> ``{"mean": [..., float_dims], "logits": {key: [..., classes]}}``,
   plus ``"log_std"`` (clipped to ``LOG_STD_RANGE``) for the Gaussian loss.

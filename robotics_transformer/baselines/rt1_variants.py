@@ -150,14 +150,7 @@ class ContinuousTransformerNetwork(TransformerNetwork):
     outputs, _ = self._run_transformer(self._assemble_tokens(image_tokens, labels), train)
     positions = action_logit_positions(t, self.tokens_per_image, self.tokens_per_action)
     head = self._head(outputs, jnp.broadcast_to(jnp.asarray(positions), (b,) + positions.shape))
-    predicted = codec.decode(head)
-    return {
-        "action_loss": codec.loss(head, actions),
-        "actions": jax.tree_util.tree_map(lambda x: x[:, -1], predicted),
-        "action_mean": head["mean"],
-        "action_labels": labels,
-        "predicted_tokens": tokenizer.tokenize(predicted),
-    }
+    return codec.training_outputs(head, actions, labels, tokenizer)
 
   def infer_step(self, observation: Mapping[str, jax.Array], state: NetworkState
                  ) -> tuple[dict[str, jax.Array], NetworkState, dict[str, jax.Array]]:
