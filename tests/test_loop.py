@@ -126,8 +126,11 @@ def test_resume_in_process_equals_uninterrupted(dataset, tmp_path, reference):
     assert losses[step] == pytest.approx(reference[step], rel=1e-6), step
 
 
-def start_worker(workdir, dataset, steps=STEPS, every=2):
+def start_worker(workdir, dataset, steps=STEPS, every=2, devices=None):
   env = dict(os.environ, PYTHONPATH=os.path.dirname(WORKER))
+  if devices:  # a data-parallel run over this many CPU devices
+    env.update(XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+               JAX_PLATFORMS="cpu")
   return subprocess.Popen([sys.executable, WORKER, workdir, dataset, str(steps), str(every)],
                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
@@ -135,6 +138,7 @@ def start_worker(workdir, dataset, steps=STEPS, every=2):
 def finish(proc, timeout=300):
   _, err = proc.communicate(timeout=timeout)
   assert proc.returncode == 0, err.decode()[-3000:]
+  return err.decode()
 
 
 def kill_when(proc, condition, timeout=300, poll=0.002):
@@ -195,6 +199,21 @@ def test_corrupt_latest_checkpoint_is_skipped(dataset, tmp_path, reference):
                           progress=False)
   assert os.listdir(os.path.join(workdir, "checkpoints_corrupt"))[0].startswith("6.")
   check_resumed_like_reference(workdir, reference, restarts=1)
+
+
+def test_checkpoint_of_four_devices_resumes_on_one(dataset, tmp_path, reference):
+  """A run data-parallel over 4 CPU devices, checkpointed at step 4, resumed by this 1-device
+  process: every loss equals the 1-device uninterrupted run's (float tolerance: the 4-device
+  step sums its gradients in another order)."""
+  workdir = str(tmp_path)
+  assert "devices 4" in finish(start_worker(workdir, dataset, steps=4, every=4, devices=4))
+  assert sorted(read_losses(workdir)) == [1, 2, 3, 4]
+  loop.train_and_evaluate(worker_config(dataset, STEPS), workdir, network=FakeNetwork(),
+                          progress=False)
+  assert logged_steps(workdir) == list(range(1, STEPS + 1))  # resumed at 5, not restarted
+  losses = read_losses(workdir)
+  for step in losses:
+    assert losses[step] == pytest.approx(reference[step], rel=1e-4), step
 
 
 @pytest.mark.slow

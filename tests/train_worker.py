@@ -38,5 +38,7 @@ def worker_config(dataset: str, steps: int, checkpoint_every: int = 2):
 if __name__ == "__main__":
   workdir, dataset, steps = sys.argv[1], sys.argv[2], int(sys.argv[3])
   every = int(sys.argv[4]) if len(sys.argv) > 4 else 2
+  import jax  # pylint: disable=g-import-not-at-top
+  print(f"devices {jax.device_count()}", file=sys.stderr, flush=True)
   loop.train_and_evaluate(worker_config(dataset, steps, every), workdir,
                           network=FakeNetwork(), progress=False)
