@@ -33,11 +33,10 @@ def time_call(fn, *args, warmup: int = 3, repeats: int = 20) -> list[float]:
   return times
 
 
-def bench(config_name: str, batch: int, dtype: str, repeats: int) -> dict:
+def bench(config_name: str, batch: int, dtype: str, repeats: int, variables) -> dict:
   config = configs.get_config(config_name)
   config.model.dtype = dtype
   network = models.build_network(config.model)
-  variables = models.init_variables(network, config.model, jax.random.PRNGKey(0))
   rng = np.random.default_rng(0)
   t = config.model.time_sequence_length
   obs = {
@@ -79,10 +78,14 @@ def main(argv: list[str] | None = None) -> None:
             f"Command: `python {' '.join(sys.argv)}` — the training call over a "
             f"{configs.get_config(args.config).model.time_sequence_length}-frame window, eval "
             f"mode, jitted, {args.repeats} timed calls after 3 warm-ups.\n\n")
+  # One initialisation serves every row: parameters are float32 whatever the compute dtype.
+  model_cfg = configs.get_config(args.config).model
+  variables = models.init_variables(models.build_network(model_cfg), model_cfg,
+                                    jax.random.PRNGKey(0))
   rows = []
   for dtype in args.dtype.split(","):
     for batch in args.batch.split(","):
-      rows.append(bench(args.config, int(batch), dtype, args.repeats))
+      rows.append(bench(args.config, int(batch), dtype, args.repeats, variables))
       # Written after every row: a run stopped at a time limit keeps what it measured.
       record = header + format_table(rows) + "\n"
       print(format_table(rows[-1:]).splitlines()[-1], flush=True)
