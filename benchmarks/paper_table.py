@@ -43,14 +43,13 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from robotics_transformer.configs import ablations  # noqa: E402
 from robotics_transformer.data import config as data_config  # noqa: E402
+from robotics_transformer.evaluation import comparison  # noqa: E402
 from robotics_transformer.evaluation import core as evaluation  # noqa: E402
 from robotics_transformer.evaluation import report  # noqa: E402
-from robotics_transformer.sequence_agent.sequence_policy import load_policy  # noqa: E402
 from robotics_transformer.sim import collect, suites  # noqa: E402
 from robotics_transformer.summary import count_parameters  # noqa: E402
 
@@ -89,28 +88,7 @@ def parse_run(name: str) -> Run:
   return Run(name, **{key: int(percent)})
 
 
-@dataclasses.dataclass(frozen=True)
-class Scale:
-  base: str
-  height: int
-  width: int
-  tasks: str
-  demos: int
-  steps: int
-  batch_size: int
-  episodes: int
-  num_worlds: int
-
-
-SCALES = {
-    "cpu": Scale("tiny", 64, 80, "pick", demos=64, steps=300, batch_size=8, episodes=8,
-                 num_worlds=8),
-    "gpu": Scale("rt1", 256, 320, "seen", demos=1024, steps=3000, batch_size=64, episodes=48,
-                 num_worlds=48),
-}
-
-
-def eval_suites(task_spec: str) -> dict:
+def eval_suites(task_spec: str) -> dict[str, dict[str, list]]:
   """suite -> level -> tasks, keeping the skills that ``task_spec`` trains."""
   skills = {t.skill for t in suites.parse_tasks(task_spec)}
   out = {}
@@ -123,83 +101,35 @@ def eval_suites(task_spec: str) -> dict:
   return out
 
 
-def training_config(run: Run, scale: Scale, args, dataset_dir: str):
-  config = ablations.training_config(run.model_row, scale.base, args.pretrained_efficientnet)
-  config.demo_data.enabled = False
+def training_config(run: Run, scale: comparison.Scale, args, dataset_dir: str):
+  """The row's training config on the demos (its share of episodes / tasks held out)."""
   train_percent = max(1, round(TRAIN_PERCENT * run.data_percent / 100))
-  config.data.datasets = {"demos": data_config.dataset_config(
+  datasets = {"demos": data_config.dataset_config(
       dataset_dir, train_split=f"train[:{train_percent}%]",
       eval_split=f"train[{TRAIN_PERCENT}%:]")}
   tasks = suites.parse_tasks(scale.tasks)
   kept = max(1, round(len(tasks) * run.task_percent / 100))
-  config.data.held_out_instructions = tuple(t.instruction for t in tasks[kept:])
-  config.data.batch_size = args.batch_size or scale.batch_size
-  config.data.image_height, config.data.image_width = scale.height, scale.width
-  config.model.image_height, config.model.image_width = scale.height, scale.width
-  t = config.train
-  t.num_train_steps = args.steps or scale.steps
-  t.seed = args.seed
-  t.log_every_steps = max(1, t.num_train_steps // 20)
-  t.checkpoint_every_steps = t.num_train_steps
-  t.eval_every_steps = 0
-  t.async_checkpointing = False
-  config.sim_eval.every_steps = 0
-  return config
+  return comparison.training_config(
+      run.model_row, scale, datasets, steps=args.steps, batch_size=args.batch_size,
+      seed=args.seed, pretrained_efficientnet=args.pretrained_efficientnet,
+      held_out_instructions=[t.instruction for t in tasks[kept:]])
 
 
-def _observation(policy, batch: int = 1) -> dict:
-  h, w, _ = policy.image_shape
-  rng = np.random.default_rng(0)
-  return {"image": jax.numpy.asarray(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)),
-          "natural_language_embedding": jax.numpy.asarray(rng.normal(size=(batch, 512)),
-                                                          jax.numpy.float32)}
-
-
-def check_policy_runs_network(policy) -> None:
-  """Raises unless ``policy.step`` gives the network's own ``infer_step`` actions (a policy
-  that calls ``TransformerNetwork.infer_step`` on a subclass would silently decode an
-  auto-regressive or continuous model as RT-1)."""
-  obs, state = _observation(policy), policy.initial_state(1)
-  got, _ = policy.step(state, obs)
-  want, _, _ = policy.network.apply(policy.variables, obs, state, method="infer_step")
-  for key in want:
-    if not np.allclose(np.asarray(got[key]), np.asarray(want[key]), atol=1e-5):
-      raise RuntimeError(f"SequencePolicy.step of {type(policy.network).__name__} differs from "
-                         f"its infer_step on {key!r}: the policy does not dispatch to the "
-                         "network's own infer_step")
-
-
-def latency_ms(policy, iters: int) -> float:
-  """p50 wall time (ms) of one jitted policy step at batch 1 (after 3 warm-up steps)."""
-  obs = _observation(policy)
-  state, times = policy.initial_state(1), []
-  for i in range(iters + 3):
-    start = time.perf_counter()
-    actions, state = policy.step(state, obs)
-    jax.block_until_ready((actions, state))
-    if i >= 3:
-      times.append(time.perf_counter() - start)
-  return 1000 * float(np.median(times))
-
-
-def run_row(run: Run, scale: Scale, args, dataset_dir: str, plan: dict) -> dict:
-  from robotics_transformer.train_lib import loop  # pylint: disable=g-import-not-at-top
+def run_row(run: Run, scale: comparison.Scale, args, dataset_dir: str, plan: dict) -> dict:
   workdir = os.path.join(args.out, run.name.replace(":", "_"))
   config = training_config(run, scale, args, dataset_dir)
-  start = time.perf_counter()
-  trained = loop.train_and_evaluate(config, workdir, progress=args.progress)
-  train_s = time.perf_counter() - start
-  policy = load_policy(workdir)
-  check_policy_runs_network(policy)
+  trained = comparison.train_model(config, workdir, progress=args.progress)
+  policy = trained.policy
+  comparison.check_policy_runs_network(policy)
   results = evaluation.evaluate_policy(
       policy, plan, episodes=args.episodes or scale.episodes, rng=args.seed,
       num_worlds=scale.num_worlds, image_size=(scale.height, scale.width),
       progress=args.progress)
   results.agent = run.name
-  return {"row": run.name, "results": results, "train_s": train_s, "steps": trained.step,
-          "final_loss": trained.train_metrics.get("loss"),
+  return {"row": run.name, "results": results, "train_s": trained.train_s,
+          "steps": trained.steps, "final_loss": trained.final_loss,
           "params": count_parameters(policy.variables)["trainable"],
-          "latency_ms": latency_ms(policy, args.latency_iters),
+          "latency_ms": comparison.latency_ms(policy, args.latency_iters),
           "network": type(policy.network).__name__, "config": config.to_dict()}
 
 
@@ -225,7 +155,7 @@ def markdown(rows: list[dict], header: str) -> str:
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--scale", choices=sorted(SCALES), default="cpu")
+  parser.add_argument("--scale", choices=sorted(comparison.SCALES), default="cpu")
   parser.add_argument("--rows", default="all",
                       help=f"comma list of {list(ablations.ROWS)}, data:P, tasks:P")
   parser.add_argument("--out", required=True)
@@ -239,7 +169,7 @@ def main(argv=None) -> int:
   parser.add_argument("--latency_iters", type=int, default=20)
   parser.add_argument("--progress", action="store_true")
   args = parser.parse_args(argv)
-  scale = SCALES[args.scale]
+  scale = comparison.SCALES[args.scale]
   try:
     runs = [parse_run(r) for r in (ablations.ROWS if args.rows == "all"
                                    else args.rows.split(","))]

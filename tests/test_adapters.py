@@ -137,3 +137,83 @@ def test_bad_adapter_definitions():
 def test_rt1_bounds_are_the_released_spec():
   spec = adapters.RT1_ACTION_SPEC
   assert spec["rotation_delta"].maximum[0] == np.float32(math.pi / 2)
+
+
+def _sim_actions(rng, num_steps=T, roll_pitch=False):
+  """RT-1 actions as the sim's pick expert writes them (no roll/pitch unless asked)."""
+  action = {key: rng.uniform(-1, 1, (num_steps, *spec.shape)).astype(np.float32)
+            for key, spec in adapters.RT1_ACTION_SPEC.items() if not spec.is_discrete}
+  if not roll_pitch:
+    action["rotation_delta"][:, :2] = 0.0
+  action["gripper_closedness_action"][:, 0] = np.asarray(
+      [-1.0, 1.0, 0.0, 0.3][:num_steps] + [1.0] * (num_steps - 4), np.float32)
+  action["terminate_episode"] = np.eye(3, dtype=np.int32)[[1] * (num_steps - 1) + [0]]
+  return action
+
+
+def test_to_kuka_convention_stores_a_close_command():
+  action = _sim_actions(np.random.default_rng(2))
+  stored = adapters.to_kuka_convention(action)
+  # Kuka's close command c in [0, 1]: c = (g + 1) / 2 (g = -1 open -> 0, g = +1 closed -> 1).
+  np.testing.assert_allclose(stored["gripper_closedness_action"][:, 0], [0.0, 1.0, 0.5, 0.65],
+                             rtol=0, atol=1e-7)
+  for key in action:
+    if key != "gripper_closedness_action":
+      np.testing.assert_array_equal(stored[key], action[key])
+  with pytest.raises(KeyError, match="expected key 'gripper_closedness_action'"):
+    adapters.to_kuka_convention({"world_vector": action["world_vector"]})
+
+
+def _stored_raw(stored, success=True):
+  raw = _fractal_raw()
+  for key, value in stored.items():
+    raw[f"steps/action/{key}"] = value
+  raw["aspects/success"] = np.bool_(success)
+  return raw
+
+
+def test_sim_kuka_adapter_round_trips_sim_actions():
+  adapter = adapters.get_adapter("sim_kuka")
+  assert adapter is adapters.SIM_KUKA_ADAPTER
+  action = _sim_actions(np.random.default_rng(3))
+  episode = adapter.to_rt1(_stored_raw(adapters.to_kuka_convention(action)), "ep")
+  gripper = episode.action["gripper_closedness_action"]
+  np.testing.assert_array_equal(gripper[:3], action["gripper_closedness_action"][:3])  # exact
+  assert abs(float(gripper[3, 0]) - 0.3) <= 2.0 ** -24 + 1e-9   # float32 rounding of g + 1
+  for key in ("world_vector", "rotation_delta", "base_displacement_vector",
+              "base_displacement_vertical_rotation", "terminate_episode"):
+    np.testing.assert_array_equal(episode.action[key], action[key])
+  assert episode.instructions == ["pick coke can"] * T   # not relabelled
+
+
+def test_sim_kuka_adapter_drops_roll_and_pitch_and_failures():
+  action = _sim_actions(np.random.default_rng(4), roll_pitch=True)
+  raw = _stored_raw(adapters.to_kuka_convention(action))
+  episode = adapters.SIM_KUKA_ADAPTER.to_rt1(raw, "ep")
+  expected = np.stack([np.zeros(T), np.zeros(T), action["rotation_delta"][:, 2]], -1)
+  np.testing.assert_array_equal(episode.action["rotation_delta"], expected.astype(np.float32))
+  assert adapters.SIM_KUKA_ADAPTER.keep(raw)
+  assert not adapters.SIM_KUKA_ADAPTER.keep(_stored_raw(adapters.to_kuka_convention(action),
+                                                        success=False))
+  leaves = _fractal_leaves()
+  adapters.SIM_KUKA_ADAPTER.check_features(leaves, "d")
+  leaves["aspects/success"] = LeafFeature("aspects/success", (), np.float32, "tensor", False)
+  with pytest.raises(adapters.EpisodeError, match="'aspects/success' must be an episode-level"):
+    adapters.SIM_KUKA_ADAPTER.check_features(leaves, "d")
+
+
+def _fractal_leaves():
+  """The leaves of the fractal features the sim collector writes (a few of them)."""
+  leaves = {
+      "steps/observation/image": LeafFeature("i", (8, 8, 3), np.uint8, "image", True),
+      "steps/observation/natural_language_embedding": LeafFeature("e", (512,), np.float32,
+                                                                  "tensor", True),
+      "steps/observation/natural_language_instruction": LeafFeature("l", (), np.object_,
+                                                                    "text", True),
+      "steps/is_last": LeafFeature("last", (), np.bool_, "tensor", True),
+      "aspects/success": LeafFeature("aspects/success", (), np.bool_, "tensor", False),
+  }
+  for key, spec in adapters.RT1_ACTION_SPEC.items():
+    leaves[f"steps/action/{key}"] = LeafFeature(key, spec.shape, np.dtype(spec.dtype), "tensor",
+                                                True)
+  return leaves

@@ -84,3 +84,48 @@ def test_schedule_covers_every_task_once_per_round():
     seen = [collect.episode_schedule(5, 0, round_index * 5 + i) for i in range(5)]
     assert sorted(seen) == list(range(5))
   assert collect.episode_schedule(5, 0, 7) == collect.episode_schedule(5, 0, 7)
+
+
+@pytest.fixture(scope="module")
+def collected_kuka(tmp_path_factory):
+  """The same episodes as ``collected``, stored in the Kuka action convention."""
+  out = tmp_path_factory.mktemp("demos_kuka")
+  return out, collect.collect_demos(out, TASKS, 2, progress=False, action_convention="kuka",
+                                    **KWARGS)
+
+
+def test_kuka_convention_stores_a_close_command_and_reads_back(collected, collected_kuka):
+  from robotics_transformer.data import adapters
+  from robotics_transformer.data.sources import EpisodeSource
+  rt1 = EpisodeSource(collected[1].dataset_dir)
+  kuka = EpisodeSource(collected_kuka[1].dataset_dir)
+  assert len(rt1) == len(kuka) == 2
+  assert "`kuka` convention" in (collected_kuka[0] / "README.md").read_text()
+  for i in range(2):
+    a, k = rt1.read(i), kuka.read(i)
+    assert a["steps/observation/image"] == k["steps/observation/image"]   # same episode
+    g = a["steps/action/gripper_closedness_action"]
+    # Kuka's close command: c = (g + 1) / 2 in [0, 1].
+    np.testing.assert_array_equal(k["steps/action/gripper_closedness_action"], (g + 1) / 2)
+    for key in ("world_vector", "rotation_delta", "base_displacement_vector",
+                "base_displacement_vertical_rotation", "terminate_episode"):
+      np.testing.assert_array_equal(k[f"steps/action/{key}"], a[f"steps/action/{key}"])
+    # The pick expert never rolls or pitches, so the Kuka mapping gives the RT-1 actions back
+    # (the gripper up to the float32 rounding of g + 1).
+    assert not np.any(a["steps/action/rotation_delta"][:, :2])
+    want = adapters.FRACTAL_ADAPTER.to_rt1(a, "rt1").action
+    got = adapters.SIM_KUKA_ADAPTER.to_rt1(k, "kuka").action
+    assert adapters.SIM_KUKA_ADAPTER.keep(k)
+    for key in want:
+      if key == "gripper_closedness_action":
+        np.testing.assert_allclose(got[key], want[key], rtol=0, atol=2.0 ** -24)
+      else:
+        np.testing.assert_array_equal(got[key], want[key])
+
+
+def test_kuka_convention_is_part_of_the_fingerprint(collected_kuka):
+  out, _ = collected_kuka
+  with pytest.raises(ValueError, match="action_convention"):
+    collect.collect_demos(out, TASKS, 2, progress=False, **KWARGS)
+  with pytest.raises(ValueError, match=r"action_convention: expected one of \['kuka', 'rt1'\]"):
+    collect.collect_demos(out, TASKS, 2, progress=False, action_convention="ur5", **KWARGS)

@@ -28,6 +28,15 @@ The paper's Kuka mapping (App. "Absorbing data from different robots") is :data:
 roll and pitch set to 0 (yaw kept), the binary gripper-close command turned into RT-1's
 closedness (close -> +1, open -> -1: ``2 * clip(c, 0, 1) - 1``), only successful episodes
 (episode feature ``success``), every instruction relabelled "pick anything".
+
+:data:`SIM_KUKA_ADAPTER` ("sim_kuka") reads simulator demos written in the Kuka convention
+(``sim.collect --action_convention=kuka``: :func:`to_kuka_convention`, the gripper stored as a
+close command in [0, 1]) back through the same :func:`kuka_actions` mapping, keeping only
+episodes whose fractal episode feature ``aspects/success`` is True. Round trip:
+``kuka_actions(to_kuka_convention(a))`` equals ``a`` with roll and pitch set to 0 (the
+gripper up to the float32 rounding of ``g + 1``: absolute error <= 2**-24, none for g in
+{-1, 0, 1}).
+Instructions are kept (not relabelled), so each sim task keeps its own instruction.
 """
 
 from __future__ import annotations
@@ -246,11 +255,30 @@ def kuka_actions(action: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
   return out
 
 
+def to_kuka_convention(action: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+  """RT-1 actions -> the Kuka convention :func:`kuka_actions` reads: the gripper closedness
+  g in [-1, 1] (+1 closed) stored as the close command ``c = (g + 1) / 2`` in [0, 1]; the other
+  keys as they are (roll and pitch stay recorded; the Kuka mapping drops them on reading).
+
+  Raises KeyError if ``gripper_closedness_action`` is missing.
+  """
+  if "gripper_closedness_action" not in action:
+    raise KeyError(f"to_kuka_convention: expected key 'gripper_closedness_action', got "
+                   f"{sorted(action)}")
+  out = dict(action)
+  closedness = np.asarray(action["gripper_closedness_action"], np.float32)
+  out["gripper_closedness_action"] = (closedness + np.float32(1.0)) / np.float32(2.0)
+  return out
+
+
 FRACTAL_ADAPTER = DatasetAdapter(name="fractal")
 KUKA_ADAPTER = DatasetAdapter(name="kuka", transform_actions=kuka_actions,
                               keep_episode_if="success", relabel_instruction="pick anything")
+SIM_KUKA_ADAPTER = DatasetAdapter(name="sim_kuka", transform_actions=kuka_actions,
+                                  keep_episode_if="aspects/success")
 
-_REGISTRY: dict[str, DatasetAdapter] = {"fractal": FRACTAL_ADAPTER, "kuka": KUKA_ADAPTER}
+_REGISTRY: dict[str, DatasetAdapter] = {"fractal": FRACTAL_ADAPTER, "kuka": KUKA_ADAPTER,
+                                        "sim_kuka": SIM_KUKA_ADAPTER}
 
 
 def register_adapter(adapter: DatasetAdapter) -> None:
@@ -261,7 +289,8 @@ def register_adapter(adapter: DatasetAdapter) -> None:
 
 
 def get_adapter(name: str) -> DatasetAdapter:
-  """The registered adapter ``name`` ("fractal", "kuka", or one added with register_adapter)."""
+  """The registered adapter ``name`` ("fractal", "kuka", "sim_kuka", or one added with
+  register_adapter)."""
   if name not in _REGISTRY:
     raise KeyError(f"unknown adapter {name!r}; registered: {sorted(_REGISTRY)}")
   return _REGISTRY[name]

@@ -48,7 +48,8 @@ def dataset_config(dataset: str, *, adapter: str = "fractal", weight: float = 1.
 
   Args:
     dataset: a dataset folder (``.../name/version``) or "name:version" under data_dir.
-    adapter: a registered adapter name ("fractal", "kuka", or one from register_adapter).
+    adapter: a registered adapter name ("fractal", "kuka", "sim_kuka", or one from
+      register_adapter).
     weight: relative sampling weight in the training mixture.
     train_split, eval_split: TFDS split strings; slicing splits by episode.
     data_dir: overrides the pipeline's data_dir for this dataset.
