@@ -44,14 +44,13 @@ import time
 
 import jax
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from robotics_transformer.configs import ablations  # noqa: E402
-from robotics_transformer.data import config as data_config  # noqa: E402
-from robotics_transformer.evaluation import comparison  # noqa: E402
-from robotics_transformer.evaluation import core as evaluation  # noqa: E402
-from robotics_transformer.evaluation import report  # noqa: E402
-from robotics_transformer.sim import collect, suites  # noqa: E402
-from robotics_transformer.summary import count_parameters  # noqa: E402
+from robotics_transformer.configs import ablations
+from robotics_transformer.data import config as data_config
+from robotics_transformer.evaluation import comparison
+from robotics_transformer.evaluation import core as evaluation
+from robotics_transformer.evaluation import report
+from robotics_transformer.sim import collect, suites
+from robotics_transformer.summary import count_parameters
 
 SUITES = ("seen", "unseen", "distractors", "backgrounds")
 # The paper's App. D.4 table (seen, unseen, distractors, backgrounds, inference ms).
