@@ -25,30 +25,41 @@ Steps (each resumable: re-running skips finished work):
 3. per row: ``evaluation.evaluate_policy`` of the final checkpoint on the suites, restricted
    to the trained skills, and the policy's per-step latency (batch 1, p50 of ``--latency_iters``
    jitted steps after warm-up);
-4. ``<out>/paper_table.md`` (success % [95% CI] per suite, inference ms, parameters, train wall
+4. ``<out>/paper_table.md`` (success % [95% CI] per suite, action-token accuracy and
+   cross-entropy on the held-out demos ``train[95%:]``, inference ms, parameters, train wall
    time, with the paper's numbers beside), ``paper_table.png`` (grouped bars) and
    ``paper_table.json``.
 
-Scales: ``cpu`` = the tiny base model, 64 x 80 images, the ``pick`` skill, a few hundred
-steps; ``gpu`` = the released RT-1 size, 256 x 320 images, all seen skills.
+A row whose training config equals an earlier row's (``data:100`` and ``rt1``; ``no_pretraining``
+and ``rt1`` when no ``--pretrained_efficientnet`` is given) reuses that row's run, marked
+"(= rt1)"; rows already in ``<out>/paper_table.json`` with the same config are not evaluated
+again.
+
+Scales (``evaluation.comparison.SCALES``): ``cpu`` = the tiny base model, 64 x 80 images, the
+``pick`` skill, 48 demos, 100 steps of batch 4, 2 episodes per suite level (sized so that every
+row runs on a 2-core CPU in one sitting; WORKSPACE_NOTES.md has the measured time); ``gpu`` =
+the released RT-1 size, 256 x 320 images, all seen skills.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
 import sys
 import time
 
 import jax
+import ml_collections
 
 from robotics_transformer.configs import ablations
 from robotics_transformer.data import config as data_config
 from robotics_transformer.evaluation import comparison
 from robotics_transformer.evaluation import core as evaluation
 from robotics_transformer.evaluation import report
+from robotics_transformer.sequence_agent.sequence_policy import load_policy
 from robotics_transformer.sim import collect, suites
 from robotics_transformer.summary import count_parameters
 
@@ -114,6 +125,19 @@ def training_config(run: Run, scale: comparison.Scale, args, dataset_dir: str):
       held_out_instructions=[t.instruction for t in tasks[kept:]])
 
 
+def config_key(config) -> str:
+  """A row's training config as canonical JSON, less its ``name``: equal keys = the same
+  training run (e.g. ``no_pretraining`` and ``rt1`` without ``--pretrained_efficientnet``)."""
+  as_dict = json.loads(json.dumps(config.to_dict()))
+  as_dict.pop("name", None)
+  return json.dumps(as_dict, sort_keys=True)
+
+
+def held_out_metrics(policy, config) -> dict[str, float]:
+  """Action-token accuracy / cross-entropy on the demos' eval split (``train[95%:]``)."""
+  return comparison.offline_metrics(policy, config, config.data.datasets)
+
+
 def run_row(run: Run, scale: comparison.Scale, args, dataset_dir: str, plan: dict) -> dict:
   workdir = os.path.join(args.out, run.name.replace(":", "_"))
   config = training_config(run, scale, args, dataset_dir)
@@ -129,16 +153,46 @@ def run_row(run: Run, scale: comparison.Scale, args, dataset_dir: str, plan: dic
           "steps": trained.steps, "final_loss": trained.final_loss,
           "params": count_parameters(policy.variables)["trainable"],
           "latency_ms": comparison.latency_ms(policy, args.latency_iters),
+          "held_out": held_out_metrics(policy, config), "workdir": workdir,
           "network": type(policy.network).__name__, "config": config.to_dict()}
+
+
+def finished_rows(path: str) -> dict[str, dict]:
+  """config_key -> row of an earlier run's ``paper_table.json`` (its evaluation is reused)."""
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    saved = json.load(f)
+  rows = {}
+  for result in saved["results"]:
+    meta = saved["metadata"].get(result["agent"])
+    if meta is None or "config" not in meta:
+      continue
+    results = evaluation.summarize(result["agent"], result["episodes"], result["max_steps"])
+    rows[config_key(ml_collections.ConfigDict(meta["config"]))] = dict(meta, results=results)
+  return rows
+
+
+def reuse_row(run: Run, row: dict, args, same_as: str | None = None) -> dict:
+  """``row`` (an identical training run) under ``run``'s name, with held-out metrics."""
+  workdir = row.get("workdir") or os.path.join(args.out, row["row"].replace(":", "_"))
+  row = dict(row, row=run.name, workdir=workdir)
+  row["results"] = dataclasses.replace(row["results"], agent=run.name)
+  if same_as:
+    row["same_as"] = same_as
+  if "held_out" not in row:
+    config = ml_collections.ConfigDict(row["config"])
+    row["held_out"] = held_out_metrics(load_policy(workdir), config)
+  return row
 
 
 def markdown(rows: list[dict], header: str) -> str:
   suite_names = [s for s in SUITES if any(s in r["results"].suites for r in rows)]
   lines = [header, "",
            "| Model | " + " | ".join(report.SUITE_TITLES[s] for s in suite_names)
-           + " | Inference (ms) | Params | Train steps | Train wall (s) | Paper (seen/unseen/"
-           "distr./backgr., ms) |",
-           "|" + " --- |" * (len(suite_names) + 6)]
+           + " | Held-out demos: token acc. / CE | Inference (ms) | Params | Train steps "
+           "| Train wall (s) | Paper (seen/unseen/distr./backgr., ms) |",
+           "|" + " --- |" * (len(suite_names) + 7)]
   for r in rows:
     rates = [r["results"].suites[s]["rate"] for s in suite_names]
     cells = [report._cell(q) for q in rates]  # pylint: disable=protected-access
@@ -146,8 +200,13 @@ def markdown(rows: list[dict], header: str) -> str:
     paper_cell = " / ".join(f"{v:g}" for v in paper) if paper else "not in the paper"
     if r["row"] == "no_token_learner":
       paper_cell = "not in the paper's tables"
-    lines.append(f"| {r['row']} | " + " | ".join(cells)
-                 + f" | {r['latency_ms']:.1f} | {r['params']:,} | {r['steps']} | "
+    held = r.get("held_out", {})
+    held_cell = (f"{100 * held['accuracy']:.1f}% / {held['cross_entropy']:.2f}"
+                 if "cross_entropy" in held else
+                 f"{100 * held['accuracy']:.1f}% / -" if "accuracy" in held else "-")
+    name = f"{r['row']} (= {r['same_as']})" if r.get("same_as") else r["row"]
+    lines.append(f"| {name} | " + " | ".join(cells)
+                 + f" | {held_cell} | {r['latency_ms']:.1f} | {r['params']:,} | {r['steps']} | "
                  f"{r['train_s']:.0f} | {paper_cell} |")
   return "\n".join(lines) + "\n"
 
@@ -185,8 +244,17 @@ def main(argv=None) -> int:
             f"{jax.devices()[0].device_kind} x {jax.device_count()}, {platform.platform()}; "
             f"{demos.episodes_written} demos of '{scale.tasks}', "
             f"`{' '.join(sys.argv)}`")
+  finished = finished_rows(os.path.join(args.out, "paper_table.json"))
   for run in runs:
-    done.append(run_row(run, scale, args, demos.dataset_dir, plan))
+    key = config_key(training_config(run, scale, args, demos.dataset_dir))
+    same = next((r for r in done if config_key(ml_collections.ConfigDict(r["config"])) == key),
+                None)
+    if same is not None:  # e.g. data:100 is the rt1 row; no_pretraining without weights
+      done.append(reuse_row(run, same, args, same_as=same["row"]))
+    elif key in finished:
+      done.append(reuse_row(run, finished[key], args))
+    else:
+      done.append(run_row(run, scale, args, demos.dataset_dir, plan))
     table = markdown(done, header)  # rewritten after every row: a partial table survives
     with open(os.path.join(args.out, "paper_table.md"), "w") as f:
       f.write(table)

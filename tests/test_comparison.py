@@ -21,10 +21,11 @@ def test_training_config_uses_the_scale_and_the_mixture():
   assert config.data.held_out_instructions == ("pick apple",)
   assert (config.data.image_height, config.data.image_width) == (64, 80)
   assert (config.model.image_height, config.model.image_width) == (64, 80)
-  assert config.data.batch_size == 8 and config.train.num_train_steps == 300
+  assert config.data.batch_size == scale.batch_size
+  assert config.train.num_train_steps == scale.steps
   assert config.train.seed == 5
-  assert config.train.checkpoint_every_steps == 300      # one checkpoint, at the end
-  assert config.train.log_every_steps == 15
+  assert config.train.checkpoint_every_steps == scale.steps   # one checkpoint, at the end
+  assert config.train.log_every_steps == max(1, scale.steps // 20)   # 20 log lines
   assert config.train.eval_every_steps == 0 and config.sim_eval.every_steps == 0
   assert not config.demo_data.enabled and not config.train.async_checkpointing
   assert config.train.pretrained_efficientnet == ""

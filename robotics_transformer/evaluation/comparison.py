@@ -47,7 +47,7 @@ class Scale:
 
 
 SCALES = {
-    "cpu": Scale("tiny", 64, 80, "pick", demos=64, steps=300, batch_size=8, episodes=8,
+    "cpu": Scale("tiny", 64, 80, "pick", demos=48, steps=100, batch_size=4, episodes=2,
                  num_worlds=8),
     "gpu": Scale("rt1", 256, 320, "seen", demos=1024, steps=3000, batch_size=64, episodes=48,
                  num_worlds=48),
