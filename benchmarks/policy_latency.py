@@ -170,7 +170,7 @@ def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iter
 
 
 def sim_rows(config_name: str, worlds: int, steps: int):
-  """Control steps/s of the jitted evaluation scan: RT-1 + physics + render, and the random
+  """Control steps/s of the jitted evaluation scan: the policy + physics + render, and the random
   policy (physics + render only), ``worlds`` worlds at the policy's image size."""
   from robotics_transformer.evaluation import agents, runner
   from robotics_transformer.sim import suites
@@ -187,7 +187,8 @@ def sim_rows(config_name: str, worlds: int, steps: int):
   env = ClassroomEnv(tasks, worlds, EnvConfig(height=h, width=w),
                      embeddings=emb.astype(np.float32))
   rows = []
-  for agent in (agents.policy_agent(policy, (h, w)), agents.random_agent()):
+  for agent in (agents.policy_agent(policy, (h, w), name=f"RT-1 ({config_name})"),
+                agents.random_agent()):
     run = runner.EpisodeRunner(env, agent, steps)
     ids = np.arange(worlds) % len(tasks)
     run.run(ids, jax.random.key(0))                      # compile + warm-up
