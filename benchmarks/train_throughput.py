@@ -21,9 +21,17 @@ default) on synthetic device-resident batches of 6-frame windows at ``--image`` 
 Out-of-memory configurations are reported as OOM. Configurations are run small batches first,
 alternating dtypes, until ``--budget_s`` is spent; the rest are reported as skipped.
 
-Needs jax, flax, optax, numpy and ml_collections only (no TensorFlow, tensorboardX, tqdm):
-the real input pipeline reads TFDS/TFRecord data with TensorFlow's protobufs, so on a GPU host
-without TensorFlow only synthetic batches are measured (see WORKSPACE_NOTES.md).
+With ``--data=DIR`` (a TFDS/RLDS dataset folder, e.g. ``<demos>/classroom_demos/1.0.0`` or
+``fractal20220817_data/0.1.0``) every configuration is also timed with the real input pipeline
+(``data.pipeline.make_train_iterator``: decode, windows, augmentation, prefetch to the device)
+feeding the same jitted step; that row's step time includes waiting for the next batch, so
+its windows/s is the end-to-end training rate and the gap to the synthetic row is the input
+pipeline's cost.
+
+Synthetic rows need jax, flax, optax, numpy and ml_collections only (no TensorFlow,
+tensorboardX, tqdm); ``--data`` needs TensorFlow + tensorflow-datasets (the real pipeline reads
+TFRecords), so a GPU host without TensorFlow measures synthetic batches only (see
+WORKSPACE_NOTES.md).
 """
 
 from __future__ import annotations
@@ -52,6 +60,7 @@ PEAKS = {"H100": (989.4, 494.7), "H200": (989.4, 494.7), "A100": (312.0, 156.0)}
 class Row:
   dtype: str
   batch: int
+  batches: str = "synthetic"
   status: str = "ok"
   step_ms: float = float("nan")
   windows_per_s: float = float("nan")
@@ -99,6 +108,54 @@ def is_oom(error: Exception) -> bool:
   return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "OOM" in text
 
 
+def timed_steps(step_fn, state, next_batch, steps: int, warmup: int) -> list[float]:
+  """Seconds per step of ``steps`` steps after ``warmup`` (each includes ``next_batch()``)."""
+  metrics = None
+  for _ in range(warmup):
+    state, metrics = step_fn(state, next_batch())
+  jax.block_until_ready(metrics)
+  times = []
+  for _ in range(steps):
+    start = time.perf_counter()
+    state, metrics = step_fn(state, next_batch())
+    jax.block_until_ready(metrics)
+    times.append(time.perf_counter() - start)
+  return times
+
+
+def pipeline_row(config_name: str, image: tuple[int, int], dtype: str, batch: int,
+                  steps: int, warmup: int, data_dir: str) -> Row:
+  """The same train step fed by the real input pipeline reading ``data_dir``."""
+  # TensorFlow is imported only here: synthetic rows run on hosts without it.
+  from robotics_transformer.configs import training  # pylint: disable=g-import-not-at-top
+  from robotics_transformer.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from robotics_transformer.data import pipeline  # pylint: disable=g-import-not-at-top
+  from robotics_transformer.train_lib import sharding  # pylint: disable=g-import-not-at-top
+  data = training.get_config("tiny").data  # the training default's pipeline settings
+  data.datasets = {"data": data_config.dataset_config(data_dir)}
+  data.batch_size = batch
+  data.image_height, data.image_width = image
+  m = configs.get_config(config_name).model
+  data.time_sequence_length = m.time_sequence_length
+  m.dtype = dtype
+  m.image_height, m.image_width = image
+  network = models.build_network(m)
+  tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 1000, None)
+  agent = agent_lib.SequenceAgent(network, tx, schedule)
+  row = Row(dtype, batch, batches="pipeline")
+  state = jax.jit(lambda r: agent.init_state(models.init_variables(network, m, r), r))(
+      jax.random.PRNGKey(0))
+  mesh = sharding.make_mesh()
+  with pipeline.make_train_iterator(data, mesh=mesh,
+                                    batch_axis=sharding.BATCH_AXIS) as iterator:
+    times = timed_steps(jax.jit(agent.train_step), state, lambda: next(iterator), steps,
+                        warmup)
+  step = statistics.median(times)
+  row.step_ms = 1e3 * step
+  row.windows_per_s = batch / step
+  return row
+
+
 def measure(config_name: str, image: tuple[int, int], dtype: str, batch: int, steps: int,
             warmup: int, peak_override: float) -> Row:
   config = configs.get_config(config_name)
@@ -124,15 +181,7 @@ def measure(config_name: str, image: tuple[int, int], dtype: str, batch: int, st
     if mem is not None:
       row.program_gib = (mem.argument_size_in_bytes + mem.output_size_in_bytes
                          + mem.temp_size_in_bytes) / 2**30
-    for _ in range(warmup):
-      state, metrics = compiled(state, data)
-    jax.block_until_ready(metrics)
-    times = []
-    for _ in range(steps):
-      start = time.perf_counter()
-      state, metrics = compiled(state, data)
-      jax.block_until_ready(metrics)
-      times.append(time.perf_counter() - start)
+    times = timed_steps(compiled, state, lambda: data, steps, warmup)
   except Exception as e:  # pylint: disable=broad-except
     if is_oom(e):
       row.status = "OOM"
@@ -155,12 +204,13 @@ def fmt(x: float, spec: str) -> str:
 
 
 def table(rows: list[Row]) -> str:
-  header = ("| dtype | batch | status | step ms | windows/s | TFLOP/step | peak TFLOP/s | MFU "
-            "| program GiB | device peak GiB |")
-  lines = [header, "|" + " --- |" * 10]
+  header = ("| dtype | batch | batches | status | step ms | windows/s | TFLOP/step "
+            "| peak TFLOP/s | MFU | program GiB | device peak GiB |")
+  lines = [header, "|" + " --- |" * 11]
   for r in rows:
-    lines.append(f"| {r.dtype} | {r.batch} | {r.status} | {fmt(r.step_ms, '.1f')} | "
-                 f"{fmt(r.windows_per_s, '.1f')} | {fmt(r.tflop_per_step, '.4g')} | "
+    lines.append(f"| {r.dtype} | {r.batch} | {r.batches} | {r.status} | "
+                 f"{fmt(r.step_ms, '.1f')} | {fmt(r.windows_per_s, '.1f')} | "
+                 f"{fmt(r.tflop_per_step, '.4g')} | "
                  f"{fmt(r.peak_tflops, '.1f')} | {fmt(100 * r.mfu, '.1f')}"
                  f"{'' if r.mfu != r.mfu else '%'} | {fmt(r.program_gib, '.2f')} | "
                  f"{fmt(r.device_peak_gib, '.2f')} |")
@@ -181,6 +231,8 @@ def main() -> None:
                       help="peak TFLOP/s for MFU (0: by device kind, see the docstring)")
   parser.add_argument("--budget_s", type=float, default=270.0,
                       help="stop starting new configurations after this many seconds")
+  parser.add_argument("--data", default="",
+                      help="TFDS/RLDS dataset folder: also time the real input pipeline")
   parser.add_argument("--out", default="", help="also write the table (markdown) here")
   args = parser.parse_args()
   image = tuple(int(v) for v in args.image.lower().split("x"))
@@ -189,7 +241,8 @@ def main() -> None:
   device = jax.devices()[0]
   title = (f"train_throughput: {datetime.date.today()}, {device.device_kind} "
            f"({jax.device_count()} x {device.platform}), config {args.config}, images "
-           f"{image[0]} x {image[1]}, T=6, synthetic device-resident batches, Adam, "
+           f"{image[0]} x {image[1]}, T=6, synthetic device-resident batches"
+           f"{f' and the input pipeline reading {args.data}' if args.data else ''}, Adam, "
            f"median of {args.steps} steps after {args.warmup} warm-up, jax {jax.__version__}")
   print(title, flush=True)
   start = time.perf_counter()
@@ -203,6 +256,10 @@ def main() -> None:
                     args.peak_tflops)
       rows.append(row)
       print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
+      if args.data and row.status == "ok":
+        rows.append(pipeline_row(args.config, image, dtype, batch, args.steps, args.warmup,
+                                  args.data))
+        print(table(rows[-1:]).splitlines()[-1], flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")
   print("\n" + text)
