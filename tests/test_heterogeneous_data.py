@@ -1,30 +1,21 @@
 """benchmarks/heterogeneous_data.py: domains, mixtures, evaluation plan and cache, Table 4."""
 
-import importlib.util
 import json
 import math
-import os
-import sys
 
 import pytest
 
+from benchmark_loading import benchmark_module
 from robotics_transformer.evaluation import core as evaluation
 from robotics_transformer.sim.backgrounds import Background
 from robotics_transformer.sim.tasks import Skill
-
-_PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks",
-                     "heterogeneous_data.py")
 
 
 @pytest.fixture(scope="module")
 def hd():
   """The benchmark script, loaded from its file (benchmarks/ is not a package)."""
-  spec = importlib.util.spec_from_file_location("heterogeneous_data_under_test", _PATH)
-  module = importlib.util.module_from_spec(spec)
-  sys.modules[spec.name] = module   # dataclasses look their module up while the file runs
-  spec.loader.exec_module(module)
-  yield module
-  del sys.modules[spec.name]
+  with benchmark_module("heterogeneous_data") as module:
+    yield module
 
 
 def test_domains_differ_in_tasks_visuals_and_action_convention(hd):

@@ -1,0 +1,80 @@
+"""benchmarks/paper_table.py: row parsing, which rows are the same training run, the training
+data each row gets, and reading finished rows back from paper_table.json."""
+
+import types
+
+import pytest
+
+from benchmark_loading import benchmark_module
+from robotics_transformer.evaluation import comparison
+from robotics_transformer.evaluation import core as evaluation
+from robotics_transformer.evaluation import report
+
+DATASET = "/data/demos/classroom_demos/1.0.0"
+
+
+@pytest.fixture(scope="module")
+def pt():
+  with benchmark_module("paper_table") as module:
+    yield module
+
+
+def _args(**kw):
+  return types.SimpleNamespace(**{"steps": 0, "batch_size": 0, "seed": 0,
+                                  "pretrained_efficientnet": "", "out": "/tmp/x", **kw})
+
+
+def _key(pt, row, **kw):
+  config = pt.training_config(pt.parse_run(row), comparison.SCALES["cpu"], _args(**kw), DATASET)
+  return pt.config_key(config)
+
+
+def test_parse_run(pt):
+  assert pt.parse_run("gato") == pt.Run("gato", model_row="gato")
+  assert pt.parse_run("data:51") == pt.Run("data:51", data_percent=51)
+  assert pt.parse_run("tasks:75") == pt.Run("tasks:75", task_percent=75)
+  for bad in ("data:0", "data:101", "tasks:x", "resnet"):
+    with pytest.raises(ValueError, match="unknown row"):
+      pt.parse_run(bad)
+
+
+def test_same_training_run_detection(pt):
+  # No ImageNet weights: no_pretraining trains exactly what rt1 trains; data:100 is rt1.
+  assert _key(pt, "no_pretraining") == _key(pt, "rt1") == _key(pt, "data:100")
+  # With weights the two differ (rt1 starts from them, no_pretraining does not).
+  assert _key(pt, "no_pretraining", pretrained_efficientnet="/w") != _key(
+      pt, "rt1", pretrained_efficientnet="/w")
+  keys = {_key(pt, r) for r in ("rt1", "bcz", "gato", "no_history", "data:51", "tasks:75")}
+  assert len(keys) == 6
+
+
+def test_row_training_data(pt):
+  def config(row):
+    return pt.training_config(pt.parse_run(row), comparison.SCALES["cpu"], _args(), DATASET)
+  # data:P trains on the first P% of the 95% training share; every row evaluates train[95%:].
+  assert config("rt1").data.datasets.demos.train_split == "train[:95%]"
+  assert config("data:51").data.datasets.demos.train_split == f"train[:{round(0.95 * 51)}%]"
+  assert {config(r).data.datasets.demos.eval_split for r in ("rt1", "data:22")} == {
+      "train[95%:]"}
+  # tasks:75 holds out the last quarter of the pick instructions (12 -> 9 kept).
+  held = config("tasks:75").data.held_out_instructions
+  assert len(held) == 3 and all(h.startswith("pick ") for h in held)
+  assert config("rt1").data.held_out_instructions == ()
+
+
+def test_finished_rows_read_back(pt, tmp_path):
+  episodes = [{"suite": "seen", "level": "all", "instruction": "pick apple", "skill": "pick",
+               "success": s, "mode": "success" if s else "timeout_no_progress", "length": 5,
+               "truncated": False, "task_displacement": 0.0, "other_displacement": 0.0}
+              for s in (True, False, False, False)]
+  results = evaluation.summarize("rt1", episodes, 35)
+  config = pt.training_config(pt.parse_run("rt1"), comparison.SCALES["cpu"], _args(), DATASET)
+  path = str(tmp_path / "paper_table.json")
+  report.write_json(path, [results], metadata={"rt1": {"row": "rt1", "latency_ms": 3.0,
+                                                       "config": config.to_dict()}})
+  rows = pt.finished_rows(path)
+  assert list(rows) == [pt.config_key(config)]
+  row = rows[pt.config_key(config)]
+  assert row["latency_ms"] == 3.0
+  assert row["results"].suites["seen"]["rate"].rate == pytest.approx(1 / 4)   # 1 of 4
+  assert pt.finished_rows(str(tmp_path / "missing.json")) == {}
