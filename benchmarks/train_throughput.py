@@ -42,9 +42,9 @@ import datetime
 import statistics
 import sys
 import time
+from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from robotics_transformer import configs, models
@@ -123,53 +123,59 @@ def timed_steps(step_fn, state, next_batch, steps: int, warmup: int) -> list[flo
   return times
 
 
-def pipeline_row(config_name: str, image: tuple[int, int], dtype: str, batch: int,
-                  steps: int, warmup: int, data_dir: str) -> Row:
+@dataclasses.dataclass
+class TrainSetup:
+  """One (config, image, dtype): the network, its agent and an initial train state."""
+  model: Any
+  network: Any
+  agent: agent_lib.SequenceAgent
+  state: Any
+
+
+def build_setup(config_name: str, image: tuple[int, int], dtype: str) -> TrainSetup:
+  m = configs.get_config(config_name).model
+  m.dtype = dtype
+  m.image_height, m.image_width = image
+  network = models.build_network(m)
+  tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 1000, None)
+  agent = agent_lib.SequenceAgent(network, tx, schedule)
+  state = jax.jit(lambda r: agent.init_state(models.init_variables(network, m, r), r))(
+      jax.random.PRNGKey(0))
+  return TrainSetup(m, network, agent, state)
+
+
+def pipeline_row(setup: TrainSetup, batch: int, steps: int, warmup: int, data_dir: str) -> Row:
   """The same train step fed by the real input pipeline reading ``data_dir``."""
   # TensorFlow is imported only here: synthetic rows run on hosts without it.
   from robotics_transformer.configs import training  # pylint: disable=g-import-not-at-top
   from robotics_transformer.data import config as data_config  # pylint: disable=g-import-not-at-top
   from robotics_transformer.data import pipeline  # pylint: disable=g-import-not-at-top
   from robotics_transformer.train_lib import sharding  # pylint: disable=g-import-not-at-top
+  m = setup.model
   data = training.get_config("tiny").data  # the training default's pipeline settings
   data.datasets = {"data": data_config.dataset_config(data_dir)}
   data.batch_size = batch
-  data.image_height, data.image_width = image
-  m = configs.get_config(config_name).model
+  data.image_height, data.image_width = m.image_height, m.image_width
   data.time_sequence_length = m.time_sequence_length
-  m.dtype = dtype
-  m.image_height, m.image_width = image
-  network = models.build_network(m)
-  tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 1000, None)
-  agent = agent_lib.SequenceAgent(network, tx, schedule)
-  row = Row(dtype, batch, batches="pipeline")
-  state = jax.jit(lambda r: agent.init_state(models.init_variables(network, m, r), r))(
-      jax.random.PRNGKey(0))
+  row = Row(m.dtype, batch, batches="pipeline")
   mesh = sharding.make_mesh()
   with pipeline.make_train_iterator(data, mesh=mesh,
                                     batch_axis=sharding.BATCH_AXIS) as iterator:
-    times = timed_steps(jax.jit(agent.train_step), state, lambda: next(iterator), steps,
-                        warmup)
+    times = timed_steps(jax.jit(setup.agent.train_step), setup.state, lambda: next(iterator),
+                        steps, warmup)
   step = statistics.median(times)
   row.step_ms = 1e3 * step
   row.windows_per_s = batch / step
   return row
 
 
-def measure(config_name: str, image: tuple[int, int], dtype: str, batch: int, steps: int,
-            warmup: int, peak_override: float) -> Row:
-  config = configs.get_config(config_name)
-  m = config.model
-  m.dtype = dtype
-  m.image_height, m.image_width = image
-  network = models.build_network(m)
-  tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 1000, None)
-  agent = agent_lib.SequenceAgent(network, tx, schedule)
+def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
+            peak_override: float) -> Row:
+  m, network, agent, state = setup.model, setup.network, setup.agent, setup.state
+  dtype = m.dtype
   row = Row(dtype, batch)
   device = jax.devices()[0]
   try:
-    state = jax.jit(lambda r: agent.init_state(models.init_variables(network, m, r), r))(
-        jax.random.PRNGKey(0))
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
     compile_start = time.perf_counter()
     compiled = jax.jit(agent.train_step).lower(state, data).compile()
@@ -246,19 +252,20 @@ def main() -> None:
            f"median of {args.steps} steps after {args.warmup} warm-up, jax {jax.__version__}")
   print(title, flush=True)
   start = time.perf_counter()
-  rows = []
+  rows, setups = [], {}
   for batch in batches:
     for dtype in dtypes:
       if time.perf_counter() - start > args.budget_s:
         rows.append(Row(dtype, batch, status="skipped (budget)"))
         continue
-      row = measure(args.config, image, dtype, batch, args.steps, args.warmup,
-                    args.peak_tflops)
+      if dtype not in setups:  # the train state does not depend on the batch size
+        setups[dtype] = build_setup(args.config, image, dtype)
+      setup = setups[dtype]
+      row = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
       rows.append(row)
       print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
       if args.data and row.status == "ok":
-        rows.append(pipeline_row(args.config, image, dtype, batch, args.steps, args.warmup,
-                                  args.data))
+        rows.append(pipeline_row(setup, batch, args.steps, args.warmup, args.data))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")
