@@ -166,8 +166,8 @@ def finished_rows(path: str) -> dict[str, dict]:
   rows = {}
   for result in saved["results"]:
     meta = saved["metadata"].get(result["agent"])
-    if meta is None or "config" not in meta:
-      continue
+    if meta is None or "config" not in meta or "same_as" in meta:
+      continue  # a row that reused another's run is not a run of its own
     results = evaluation.summarize(result["agent"], result["episodes"], result["max_steps"])
     rows[config_key(ml_collections.ConfigDict(meta["config"]))] = dict(meta, results=results)
   return rows
@@ -245,16 +245,17 @@ def main(argv=None) -> int:
             f"{demos.episodes_written} demos of '{scale.tasks}', "
             f"`{' '.join(sys.argv)}`")
   finished = finished_rows(os.path.join(args.out, "paper_table.json"))
+  done_by_key: dict[str, dict] = {}
   for run in runs:
     key = config_key(training_config(run, scale, args, demos.dataset_dir))
-    same = next((r for r in done if config_key(ml_collections.ConfigDict(r["config"])) == key),
-                None)
-    if same is not None:  # e.g. data:100 is the rt1 row; no_pretraining without weights
+    if key in done_by_key:  # e.g. data:100 is the rt1 row; no_pretraining without weights
+      same = done_by_key[key]
       done.append(reuse_row(run, same, args, same_as=same["row"]))
     elif key in finished:
       done.append(reuse_row(run, finished[key], args))
     else:
       done.append(run_row(run, scale, args, demos.dataset_dir, plan))
+    done_by_key.setdefault(key, done[-1])
     table = markdown(done, header)  # rewritten after every row: a partial table survives
     with open(os.path.join(args.out, "paper_table.md"), "w") as f:
       f.write(table)

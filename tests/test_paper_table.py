@@ -70,11 +70,15 @@ def test_finished_rows_read_back(pt, tmp_path):
   results = evaluation.summarize("rt1", episodes, 35)
   config = pt.training_config(pt.parse_run("rt1"), comparison.SCALES["cpu"], _args(), DATASET)
   path = str(tmp_path / "paper_table.json")
-  report.write_json(path, [results], metadata={"rt1": {"row": "rt1", "latency_ms": 3.0,
-                                                       "config": config.to_dict()}})
+  reused = evaluation.summarize("data:100", episodes, 35)
+  report.write_json(path, [results, reused], metadata={
+      "rt1": {"row": "rt1", "latency_ms": 3.0, "config": config.to_dict()},
+      "data:100": {"row": "data:100", "same_as": "rt1", "latency_ms": 3.0,
+                   "config": config.to_dict()}})
   rows = pt.finished_rows(path)
   assert list(rows) == [pt.config_key(config)]
   row = rows[pt.config_key(config)]
+  assert row["row"] == "rt1" and "same_as" not in row   # the run itself, not its reuse
   assert row["latency_ms"] == 3.0
   assert row["results"].suites["seen"]["rate"].rate == pytest.approx(1 / 4)   # 1 of 4
   assert pt.finished_rows(str(tmp_path / "missing.json")) == {}
