@@ -29,8 +29,7 @@ from tqdm import tqdm
 from robotics_transformer.data import config as config_lib
 from robotics_transformer.data import image_ops, pipeline, synthetic
 
-NOTES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                     "WORKSPACE_NOTES.md")
+from records import NOTES
 
 
 def _cpu_name() -> str:

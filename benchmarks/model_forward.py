@@ -21,6 +21,8 @@ import numpy as np
 
 from robotics_transformer import configs, models
 
+from records import publish
+
 
 def time_call(fn, *args, warmup: int = 3, repeats: int = 20) -> list[float]:
   for _ in range(warmup):
@@ -92,10 +94,7 @@ def main(argv: list[str] | None = None) -> None:
       if args.out:
         with open(args.out, "w") as f:
           f.write(record)
-  print(record)
-  if args.notes:
-    with open(args.notes, "a") as f:
-      f.write(record)
+  publish(record, notes=args.notes)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,8 @@ from robotics_transformer import configs, models
 from robotics_transformer.sequence_agent import sequence_agent as sa
 from robotics_transformer.train_lib import sharding
 
+from records import publish
+
 
 def make_batch(network, model_config, batch_size: int, seed: int = 0) -> dict:
   rng = np.random.default_rng(seed)
@@ -82,10 +84,7 @@ def main(argv: list[str] | None = None) -> None:
       f"| {n} | {', '.join(f'{x:.9g}' for x in ln)} |\n\n"
       f"max loss difference {np.max(np.abs(l1 - ln)):.3g}; ||params_1 - params_{n}|| / "
       f"||3-step update|| = {diff / update:.3g}\n")
-  print(record)
-  if args.notes:
-    with open(args.notes, "a") as f:
-      f.write(record)
+  publish(record, notes=args.notes)
 
 
 if __name__ == "__main__":

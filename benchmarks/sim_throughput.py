@@ -43,8 +43,7 @@ from robotics_transformer.sim.experts import ScriptedExpert
 from robotics_transformer.sim.rollout import rollout
 from robotics_transformer.sim.tasks import unique_instructions
 
-NOTES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                     "WORKSPACE_NOTES.md")
+from records import NOTES, publish
 
 
 def _device_name() -> str:
@@ -167,13 +166,7 @@ def main(argv=None) -> None:
   record = (f"\n### Simulator throughput, {datetime.date.today().isoformat()}, "
             f"{_device_name()}\n\n`{command}` (agent: {args.agent}, {args.steps} control "
             f"steps per scan, median of {args.repeats})\n\n{table}\n")
-  print(record)
-  if args.out:
-    with open(args.out, "w") as f:
-      f.write(record)
-  if not args.no_notes:
-    with open(NOTES, "a") as f:
-      f.write(record)
+  publish(record, out=args.out, notes=None if args.no_notes else NOTES)
 
 
 if __name__ == "__main__":
