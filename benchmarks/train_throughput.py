@@ -10,8 +10,9 @@ default) on synthetic device-resident batches of 6-frame windows at ``--image`` 
 ``--warmup``, and reports:
 
 - step time (median) and windows/s = batch / step time;
-- FLOPs per step counted by XLA (``jit(...).lower(...).compile().cost_analysis()["flops"]``)
-  and MFU = FLOPs / step time / peak, with the peak stated in the table (``--peak_tflops``,
+- FLOPs per step counted by XLA on the program as lowered, before backend optimisation
+  (``jit(...).lower(...).cost_analysis()["flops"]``; see ``step_flops``) and MFU = FLOPs /
+  step time / peak, with the peak stated in the table (``--peak_tflops``,
   default by device kind: H100/H200 SXM dense bf16 989 TFLOP/s, TF32 495 TFLOP/s for float32
   runs, since XLA's default float32 matmul precision on Hopper uses TF32 tensor cores);
 - memory: the compiled program's size (arguments + outputs + temporaries, from
@@ -169,6 +170,20 @@ def pipeline_row(setup: TrainSetup, batch: int, steps: int, warmup: int, data_di
   return row
 
 
+def step_flops(lowered: Any) -> float:
+  """FLOPs of one call of a lowered (not yet compiled) jitted function, by XLA's cost analysis.
+
+  The count is taken before backend optimisation on purpose: after compilation for a GPU,
+  convolutions are cuDNN custom calls whose FLOPs the compiled module's cost analysis leaves
+  out (an H100 run of the rt1 train step at batch 64 reported 0.86 TFLOP compiled against 5.10
+  TFLOP lowered; the EfficientNet-B3's convolutions alone are about 3.6 GFLOP per 300 x 300
+  frame forward, 6 frames per window). NaN where the backend gives no count.
+  """
+  cost = lowered.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float((cost or {}).get("flops", float("nan")))
+
+
 def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
             peak_override: float) -> Row:
   m, network, agent, state = setup.model, setup.network, setup.agent, setup.state
@@ -178,11 +193,10 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   try:
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
     compile_start = time.perf_counter()
-    compiled = jax.jit(agent.train_step).lower(state, data).compile()
+    lowered = jax.jit(agent.train_step).lower(state, data)
+    flops = step_flops(lowered)
+    compiled = lowered.compile()
     row.compile_s = time.perf_counter() - compile_start
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", float("nan")))
     mem = compiled.memory_analysis()
     if mem is not None:
       row.program_gib = (mem.argument_size_in_bytes + mem.output_size_in_bytes

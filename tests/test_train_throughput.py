@@ -1,0 +1,35 @@
+"""benchmarks/train_throughput.py: the FLOP count behind its MFU column, checked against the
+closed-form FLOPs of a matmul and of a convolution (2 per multiply-add)."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from benchmark_loading import benchmark_module
+
+
+@pytest.fixture(scope="module")
+def tt():
+  with benchmark_module("train_throughput") as module:
+    yield module
+
+
+def test_step_flops_of_a_matmul_is_two_m_n_k(tt):
+  m, k, n = 24, 40, 56
+  lowered = jax.jit(jnp.matmul).lower(jnp.ones((m, k)), jnp.ones((k, n)))
+  assert tt.step_flops(lowered) == pytest.approx(2 * m * n * k, rel=1e-6)
+
+
+def test_step_flops_counts_a_convolution(tt):
+  batch, height, width, c_in, c_out, kernel = 2, 12, 10, 3, 8, 3
+
+  def conv(x, w):
+    return jax.lax.conv_general_dilated(x, w, (1, 1), "VALID",
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+  lowered = jax.jit(conv).lower(jnp.ones((batch, height, width, c_in)),
+                                jnp.ones((kernel, kernel, c_in, c_out)))
+  out_positions = batch * (height - kernel + 1) * (width - kernel + 1)
+  expected = 2 * out_positions * c_out * c_in * kernel * kernel
+  # XLA may add the output's element count (the accumulations' adds); allow for that only.
+  assert expected <= tt.step_flops(lowered) <= expected + out_positions * c_out
