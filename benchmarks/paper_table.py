@@ -50,9 +50,11 @@ import os
 import platform
 import sys
 import time
+import types
 
 import jax
 import ml_collections
+import tensorflow_datasets as tfds
 
 from robotics_transformer.configs import ablations
 from robotics_transformer.data import config as data_config
@@ -109,6 +111,13 @@ def eval_suites(task_spec: str) -> dict[str, dict[str, list]]:
     if levels:
       out[name] = levels
   return out
+
+
+def held_out_episodes(num_demos: int) -> int:
+  """Episodes in the held-out split ``train[95%:]`` of ``num_demos`` demos, as TFDS reads it."""
+  instruction = tfds.core.ReadInstruction.from_spec(f"train[{TRAIN_PERCENT}%:]")
+  absolute = instruction.to_absolute({"train": types.SimpleNamespace(num_examples=num_demos)})
+  return sum((a.to if a.to is not None else num_demos) - (a.from_ or 0) for a in absolute)
 
 
 def training_config(run: Run, scale: comparison.Scale, args, dataset_dir: str):
@@ -228,6 +237,10 @@ def main(argv=None) -> int:
   parser.add_argument("--progress", action="store_true")
   args = parser.parse_args(argv)
   scale = comparison.SCALES[args.scale]
+  num_demos = args.demos or scale.demos
+  if not held_out_episodes(num_demos):  # checked before collecting and training, not after
+    parser.error(f"--demos={num_demos}: the held-out split train[{TRAIN_PERCENT}%:] of "
+                 f"{num_demos} episodes is empty (TFDS rounds to the closest episode)")
   try:
     runs = [parse_run(r) for r in (ablations.ROWS if args.rows == "all"
                                    else args.rows.split(","))]
@@ -236,7 +249,7 @@ def main(argv=None) -> int:
   os.makedirs(args.out, exist_ok=True)
   demos = collect.collect_demos(
       os.path.join(args.out, "demos"), suites.parse_tasks(scale.tasks),
-      args.demos or scale.demos, num_worlds=scale.num_worlds, height=scale.height,
+      num_demos, num_worlds=scale.num_worlds, height=scale.height,
       width=scale.width, seed=args.seed, progress=args.progress)
   plan = eval_suites(scale.tasks)
   done = []

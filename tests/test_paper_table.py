@@ -82,3 +82,18 @@ def test_finished_rows_read_back(pt, tmp_path):
   assert row["latency_ms"] == 3.0
   assert row["results"].suites["seen"]["rate"].rate == pytest.approx(1 / 4)   # 1 of 4
   assert pt.finished_rows(str(tmp_path / "missing.json")) == {}
+
+
+@pytest.mark.parametrize("num_demos", [5, 10, 11, 19, 20, 21, 48, 1024])
+def test_held_out_episodes_round_to_the_closest_episode(pt, num_demos):
+  # train[95%:] starts at 95% of the episodes rounded half up (integer arithmetic).
+  start = (95 * num_demos + 50) // 100
+  assert pt.held_out_episodes(num_demos) == num_demos - start
+
+
+def test_too_few_demos_for_the_held_out_split_fail_before_any_work(pt, tmp_path, capsys):
+  # 10 episodes: train[95%:] starts at round(9.5) = 10, so it is empty.
+  with pytest.raises(SystemExit):
+    pt.main(["--scale=cpu", "--demos=10", f"--out={tmp_path}"])
+  assert "--demos=10" in capsys.readouterr().err
+  assert not (tmp_path / "demos").exists()
