@@ -47,6 +47,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.sharding import Mesh
 
 from robotics_transformer import configs, models
 from robotics_transformer.configs.training import optimizer_config
@@ -145,8 +146,10 @@ def build_setup(config_name: str, image: tuple[int, int], dtype: str) -> TrainSe
   return TrainSetup(m, network, agent, state)
 
 
-def pipeline_row(setup: TrainSetup, batch: int, steps: int, warmup: int, data_dir: str) -> Row:
-  """The same train step fed by the real input pipeline reading ``data_dir``."""
+def pipeline_row(setup: TrainSetup, compiled_step: Any, batch: int, steps: int, warmup: int,
+                 data_dir: str) -> Row:
+  """The synthetic row's compiled train step fed by the real input pipeline reading
+  ``data_dir``, placing batches on the same single device (no second compilation)."""
   # TensorFlow is imported only here: synthetic rows run on hosts without it.
   from robotics_transformer.configs import training  # pylint: disable=g-import-not-at-top
   from robotics_transformer.data import config as data_config  # pylint: disable=g-import-not-at-top
@@ -159,11 +162,10 @@ def pipeline_row(setup: TrainSetup, batch: int, steps: int, warmup: int, data_di
   data.image_height, data.image_width = m.image_height, m.image_width
   data.time_sequence_length = m.time_sequence_length
   row = Row(m.dtype, batch, batches="pipeline")
-  mesh = sharding.make_mesh()
+  mesh = Mesh(np.asarray(jax.devices()[:1]), (sharding.BATCH_AXIS,))
   with pipeline.make_train_iterator(data, mesh=mesh,
                                     batch_axis=sharding.BATCH_AXIS) as iterator:
-    times = timed_steps(jax.jit(setup.agent.train_step), setup.state, lambda: next(iterator),
-                        steps, warmup)
+    times = timed_steps(compiled_step, setup.state, lambda: next(iterator), steps, warmup)
   step = statistics.median(times)
   row.step_ms = 1e3 * step
   row.windows_per_s = batch / step
@@ -185,7 +187,8 @@ def step_flops(lowered: Any) -> float:
 
 
 def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
-            peak_override: float) -> Row:
+            peak_override: float) -> tuple[Row, Any]:
+  """The synthetic row of one batch size, and its compiled train step (None if OOM)."""
   m, network, agent, state = setup.model, setup.network, setup.agent, setup.state
   dtype = m.dtype
   row = Row(dtype, batch)
@@ -205,7 +208,7 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   except Exception as e:  # pylint: disable=broad-except
     if is_oom(e):
       row.status = "OOM"
-      return row
+      return row, None
     raise
   step = statistics.median(times)
   row.step_ms = 1e3 * step
@@ -216,7 +219,7 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   stats = device.memory_stats() or {}
   if "peak_bytes_in_use" in stats:
     row.device_peak_gib = stats["peak_bytes_in_use"] / 2**30
-  return row
+  return row, compiled
 
 
 def fmt(x: float, spec: str) -> str:
@@ -275,11 +278,12 @@ def main() -> None:
       if dtype not in setups:  # the train state does not depend on the batch size
         setups[dtype] = build_setup(args.config, image, dtype)
       setup = setups[dtype]
-      row = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
+      row, compiled_step = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
       rows.append(row)
       print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
       if args.data and row.status == "ok":
-        rows.append(pipeline_row(setup, batch, args.steps, args.warmup, args.data))
+        rows.append(pipeline_row(setup, compiled_step, batch, args.steps, args.warmup,
+                                 args.data))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")
