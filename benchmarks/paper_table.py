@@ -147,9 +147,10 @@ def held_out_metrics(policy, config) -> dict[str, float]:
   return comparison.offline_metrics(policy, config, config.data.datasets)
 
 
-def run_row(run: Run, scale: comparison.Scale, args, dataset_dir: str, plan: dict) -> dict:
+def run_row(run: Run, config: ml_collections.ConfigDict, scale: comparison.Scale, args,
+            plan: dict) -> dict:
+  """Trains ``run`` with its ``config`` (``training_config``), evaluates and times it."""
   workdir = os.path.join(args.out, run.name.replace(":", "_"))
-  config = training_config(run, scale, args, dataset_dir)
   trained = comparison.train_model(config, workdir, progress=args.progress)
   policy = trained.policy
   comparison.check_policy_runs_network(policy)
@@ -260,14 +261,15 @@ def main(argv=None) -> int:
   finished = finished_rows(os.path.join(args.out, "paper_table.json"))
   done_by_key: dict[str, dict] = {}
   for run in runs:
-    key = config_key(training_config(run, scale, args, demos.dataset_dir))
+    config = training_config(run, scale, args, demos.dataset_dir)
+    key = config_key(config)
     if key in done_by_key:  # e.g. data:100 is the rt1 row; no_pretraining without weights
       same = done_by_key[key]
       done.append(reuse_row(run, same, args, same_as=same["row"]))
     elif key in finished:
       done.append(reuse_row(run, finished[key], args))
     else:
-      done.append(run_row(run, scale, args, demos.dataset_dir, plan))
+      done.append(run_row(run, config, scale, args, plan))
     done_by_key.setdefault(key, done[-1])
     table = markdown(done, header)  # rewritten after every row: a partial table survives
     with open(os.path.join(args.out, "paper_table.md"), "w") as f:

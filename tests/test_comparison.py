@@ -92,13 +92,19 @@ def test_latency_runs_warmups_plus_iters_on_the_policy_shapes():
 class _SignNetwork:
   """Labels all 0; predicts 0 exactly where the frame's world_vector x >= 0 (else 1)."""
 
+  class action_tokenizer:  # what SequenceAgent reads of a network's tokenizer
+    @staticmethod
+    def token_slices():
+      return {}
+
   def apply(self, variables, observations, actions, train):
     import jax.numpy as jnp
     assert not train
     x = actions["world_vector"][..., 0]                              # [B, T]
     labels = jnp.zeros(x.shape + (11,), jnp.int32)
     predicted = jnp.broadcast_to(jnp.where(x >= 0, 0, 1)[..., None], labels.shape)
-    return {"action_labels": labels, "predicted_tokens": predicted}
+    return {"action_labels": labels, "predicted_tokens": predicted,
+            "action_loss": jnp.zeros(x.shape)}
 
 
 def test_offline_metrics_weights_real_frames_of_non_final_windows(tmp_path):
@@ -112,7 +118,7 @@ def test_offline_metrics_weights_real_frames_of_non_final_windows(tmp_path):
   datasets = {"toy": data_config.dataset_config(folder, eval_split="train")}
   config = comparison.training_config("rt1", scale, datasets)
   config.data.num_workers = 1
-  policy = SimpleNamespace(network=_SignNetwork(), variables={})
+  policy = SimpleNamespace(network=_SignNetwork(), variables={"params": {}, "batch_stats": {}})
   got = comparison.offline_metrics(policy, config, datasets)
   # Reference: windows of 6 frames end at every step but the last; frames before the episode
   # start are padding (weight 0); each real frame counts once per window that holds it.

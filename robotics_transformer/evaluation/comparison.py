@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import ml_collections
 import numpy as np
+import optax
 
 from robotics_transformer.configs import ablations
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, load_policy
@@ -134,16 +135,12 @@ def offline_metrics(policy: SequencePolicy, config: ml_collections.ConfigDict,
   eval_config = ml_collections.ConfigDict(config.to_dict())
   eval_config.data.datasets = ml_collections.ConfigDict(dict(datasets))
   eval_config.train.eval_num_batches = None  # one full pass
-  network = policy.network
-
-  @jax.jit
-  def eval_step(variables, batch):
-    outputs = network.apply(variables, batch["observation"], batch["action"], train=False)
-    weights = agent_lib.loss_weights(batch["pad_mask"], batch["loss_mask"])
-    return agent_lib.token_metrics(outputs, weights, {})
-
+  # The training loop's own eval step; it reads only the state's params and batch_stats, so
+  # an optimiser-less agent and state serve.
+  agent = agent_lib.SequenceAgent(policy.network, optax.identity(), optax.constant_schedule(0.0))
+  state = agent.init_state(policy.variables, jax.random.PRNGKey(0))
   metrics = loop._evaluate_offline(  # pylint: disable=protected-access
-      eval_step, policy.variables, eval_config, sharding.make_mesh())
+      jax.jit(agent.eval_step), state, eval_config, sharding.make_mesh())
   return {k: metrics[k] for k in ("accuracy", "cross_entropy") if k in metrics}
 
 
