@@ -131,14 +131,17 @@ def training_config(run: Run, scale: comparison.Scale, args, dataset_dir: str):
   return comparison.training_config(
       run.model_row, scale, datasets, steps=args.steps, batch_size=args.batch_size,
       seed=args.seed, pretrained_efficientnet=args.pretrained_efficientnet,
-      held_out_instructions=[t.instruction for t in tasks[kept:]])
+      held_out_instructions=[t.instruction for t in tasks[kept:]],
+      checkpoint_every=args.checkpoint_every)
 
 
 def config_key(config) -> str:
-  """A row's training config as canonical JSON, less its ``name``: equal keys = the same
-  training run (e.g. ``no_pretraining`` and ``rt1`` without ``--pretrained_efficientnet``)."""
+  """A row's training config as canonical JSON, less its ``name`` and checkpoint cadence: equal
+  keys = the same training run (e.g. ``no_pretraining`` and ``rt1`` without
+  ``--pretrained_efficientnet``)."""
   as_dict = json.loads(json.dumps(config.to_dict()))
   as_dict.pop("name", None)
+  as_dict.get("train", {}).pop("checkpoint_every_steps", None)
   return json.dumps(as_dict, sort_keys=True)
 
 
@@ -235,6 +238,9 @@ def main(argv=None) -> int:
   parser.add_argument("--pretrained_efficientnet", default="",
                       help="convert_keras output for the rows in ablations.PRETRAINED_ROWS")
   parser.add_argument("--latency_iters", type=int, default=20)
+  parser.add_argument("--checkpoint_every", type=int, default=0,
+                      help="training checkpoint every N steps (0: at the last step only); lets "
+                      "a row killed mid-training (e.g. by a 10-minute GPU call) resume")
   parser.add_argument("--progress", action="store_true")
   args = parser.parse_args(argv)
   scale = comparison.SCALES[args.scale]

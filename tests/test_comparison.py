@@ -43,6 +43,13 @@ def test_training_config_overrides_and_errors():
   ).train.pretrained_efficientnet == "/weights"
   with pytest.raises(ValueError, match="datasets: expected at least one"):
     comparison.training_config("rt1", scale, {})
+  # Checkpoint cadence: every N steps (the loop also saves the last step), never past the end.
+  assert comparison.training_config("rt1", scale, _datasets(), steps=7, checkpoint_every=3
+                                    ).train.checkpoint_every_steps == 3
+  assert comparison.training_config("rt1", scale, _datasets(), steps=7, checkpoint_every=50
+                                    ).train.checkpoint_every_steps == 7
+  with pytest.raises(ValueError, match="checkpoint_every: expected >= 0"):
+    comparison.training_config("rt1", scale, _datasets(), checkpoint_every=-1)
 
 
 class _FakeNetwork:

@@ -21,7 +21,8 @@ def pt():
 
 def _args(**kw):
   return types.SimpleNamespace(**{"steps": 0, "batch_size": 0, "seed": 0,
-                                  "pretrained_efficientnet": "", "out": "/tmp/x", **kw})
+                                  "pretrained_efficientnet": "", "out": "/tmp/x",
+                                  "checkpoint_every": 0, **kw})
 
 
 def _key(pt, row, **kw):
@@ -46,6 +47,10 @@ def test_same_training_run_detection(pt):
       pt, "rt1", pretrained_efficientnet="/w")
   keys = {_key(pt, r) for r in ("rt1", "bcz", "gato", "no_history", "data:51", "tasks:75")}
   assert len(keys) == 6
+  # The checkpoint cadence changes when a run saves, not what it trains: a run resumed with
+  # another --checkpoint_every is the same row.
+  assert _key(pt, "rt1", checkpoint_every=100) == _key(pt, "rt1")
+  assert _key(pt, "rt1", steps=50) != _key(pt, "rt1")
 
 
 def test_row_training_data(pt):

@@ -58,7 +58,8 @@ SCALES = {
 def training_config(model_row: str, scale: Scale,
                     datasets: Mapping[str, ml_collections.ConfigDict], *, steps: int = 0,
                     batch_size: int = 0, seed: int = 0, pretrained_efficientnet: str = "",
-                    held_out_instructions: Sequence[str] = ()) -> ml_collections.ConfigDict:
+                    held_out_instructions: Sequence[str] = (),
+                    checkpoint_every: int = 0) -> ml_collections.ConfigDict:
   """The training config of ``model_row`` (``ablations.ROWS``) at ``scale`` on ``datasets``.
 
   Args:
@@ -71,11 +72,17 @@ def training_config(model_row: str, scale: Scale,
     pretrained_efficientnet: ``convert_keras`` output for the rows in
       ``ablations.PRETRAINED_ROWS``.
     held_out_instructions: instructions no training batch may contain.
+    checkpoint_every: training checkpoint cadence in steps (0: only at the last step); a run
+      killed mid-training (e.g. by a time-limited GPU call) resumes from its last checkpoint.
 
   Returns:
     A config for ``train_lib.loop.train_and_evaluate``: the simulator demo source, periodic
-    evaluation and the in-loop sim evaluation off; one checkpoint at the last step.
+    evaluation and the in-loop sim evaluation off; checkpoints every ``checkpoint_every``
+    steps and at the last step.
   """
+  if checkpoint_every < 0:
+    raise ValueError(f"checkpoint_every: expected >= 0 (0: at the last step only), got "
+                     f"{checkpoint_every}")
   if not datasets:
     raise ValueError("datasets: expected at least one {label: dataset_config(...)}, got none")
   config = ablations.training_config(model_row, scale.base, pretrained_efficientnet)
@@ -89,7 +96,7 @@ def training_config(model_row: str, scale: Scale,
   t.num_train_steps = steps or scale.steps
   t.seed = seed
   t.log_every_steps = max(1, t.num_train_steps // 20)
-  t.checkpoint_every_steps = t.num_train_steps
+  t.checkpoint_every_steps = min(checkpoint_every or t.num_train_steps, t.num_train_steps)
   t.eval_every_steps = 0
   t.async_checkpointing = False
   config.sim_eval.every_steps = 0
