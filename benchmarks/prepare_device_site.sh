@@ -3,7 +3,7 @@
 # the real input pipeline, paper_table.py, sim evaluation) as ONE installed site folder,
 # xz-compressed and split into parts of at most 61 MiB under ./.devsite/ (one device call
 # carries at most 64 MiB). Installing ahead of time and dropping tensorflow/include (C++
-# headers, 283 MB, never imported) makes it ~5 carry calls instead of the 10 of the two wheel
+# headers, 283 MB, never imported) makes it 6 carry calls instead of the 10 of the two wheel
 # sets (.tfwhl/ from prepare_tf_wheels.sh, .whl/ from ../shared/device's MuJoCo/Warp script),
 # whose wheels it installs. Needs a Python 3.12 with pip (the device's version):
 #

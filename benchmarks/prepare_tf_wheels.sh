@@ -8,11 +8,8 @@
 #
 #   bash benchmarks/prepare_tf_wheels.sh            # extra NAME==VERSION arguments are added
 #
-# On the device, one call per part (calls must follow each other within ~30 s, or the warm
-# machine is given back and /tmp is lost), each carrying only that part:
-#   run(carry=[".tfwhl/part-00"], command="mkdir -p /tmp/tfstash && cp .tfwhl/part-* /tmp/tfstash/")
-#   ... part-01, ..., then in the call with the last part:
-#   cp .tfwhl/part-* /tmp/tfstash/ && bash benchmarks/install_tf_wheels.sh && export PYTHONPATH=/tmp/site:$PYTHONPATH
+# The device does not install these wheels itself: benchmarks/prepare_device_site.sh installs
+# them (with the MuJoCo set) into one compressed site folder that the device unpacks.
 # The versions are the ones this project's CI resolves (pyproject.toml): tensorflow-cpu 2.22.0,
 # tensorflow-datasets 4.9.10. promise has no wheel on the index and is built here (pure Python).
 set -euo pipefail
