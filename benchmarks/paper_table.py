@@ -33,7 +33,11 @@ Steps (each resumable: re-running skips finished work):
 A row whose training config equals an earlier row's (``data:100`` and ``rt1``; ``no_pretraining``
 and ``rt1`` when no ``--pretrained_efficientnet`` is given) reuses that row's run, marked
 "(= rt1)"; rows already in ``<out>/paper_table.json`` with the same config are not evaluated
-again.
+again (and rows there that a run does not ask for stay in the JSON).
+
+A row that fails (e.g. out of device memory) is listed under the table with its error and
+left out of the JSON, the remaining rows still run, and the exit status is 1; re-running
+retries it (its training resumes from its last checkpoint).
 
 Scales (``evaluation.comparison.SCALES``): ``cpu`` = the tiny base model, 64 x 80 images, the
 ``pick`` skill, 48 demos, 100 steps of batch 4, 2 episodes per suite level (sized so that every
@@ -50,6 +54,7 @@ import os
 import platform
 import sys
 import time
+import traceback
 import types
 
 import jax
@@ -266,6 +271,7 @@ def main(argv=None) -> int:
             f"`{' '.join(sys.argv)}`")
   finished = finished_rows(os.path.join(args.out, "paper_table.json"))
   done_by_key: dict[str, dict] = {}
+  failed: dict[str, str] = {}  # row -> error: reported, not saved, retried by the next run
   for run in runs:
     config = training_config(run, scale, args, demos.dataset_dir)
     key = config_key(config)
@@ -275,18 +281,45 @@ def main(argv=None) -> int:
     elif key in finished:
       done.append(reuse_row(run, finished[key], args))
     else:
-      done.append(run_row(run, config, scale, args, plan))
-    done_by_key.setdefault(key, done[-1])
-    table = markdown(done, header)  # rewritten after every row: a partial table survives
-    with open(os.path.join(args.out, "paper_table.md"), "w") as f:
-      f.write(table)
-    report.bar_chart(os.path.join(args.out, "paper_table.png"), [r["results"] for r in done],
-                     title=f"paper table ({args.scale} scale)")
-    report.write_json(os.path.join(args.out, "paper_table.json"), [r["results"] for r in done],
+      try:
+        done.append(run_row(run, config, scale, args, plan))
+      except Exception as e:  # pylint: disable=broad-except
+        # One row's failure (e.g. out of memory) must not cost the rows after it.
+        traceback.print_exc()
+        message = str(e).strip().splitlines()
+        failed[run.name] = type(e).__name__ + (f": {message[0][:300]}" if message else "")
+        print(f"row {run.name} FAILED ({failed[run.name]}); going on with the next row",
+              file=sys.stderr, flush=True)
+    if run.name not in failed:
+      done_by_key.setdefault(key, done[-1])
+    # Rows of the earlier paper_table.json that this run does not redo stay in the JSON.
+    names = {r["row"] for r in done}
+    earlier = [r for k, r in finished.items() if k not in done_by_key and r["row"] not in names]
+    write_outputs(args.out, done, failed, header, args.scale, earlier)
+  return 1 if failed else 0
+
+
+def write_outputs(out: str, done: list[dict], failed: dict[str, str], header: str,
+                  scale_name: str, earlier: list[dict] = ()) -> None:
+  """Rewrites paper_table.{md,png,json} under ``out`` (after every row: a partial table
+  survives a killed run). Failed rows are listed under the table and left out of the JSON,
+  so a rerun retries them; ``earlier`` (finished rows of a previous run that this one did not
+  ask for) are kept in the JSON only."""
+  table = markdown(done, header) if done else header + "\n\nNo row finished.\n"
+  if failed:
+    table += "\nFailed rows (not in the table; a rerun retries them):\n\n" + "".join(
+        f"- {name}: {error}\n" for name, error in failed.items())
+  with open(os.path.join(out, "paper_table.md"), "w") as f:
+    f.write(table)
+  if done:
+    report.bar_chart(os.path.join(out, "paper_table.png"), [r["results"] for r in done],
+                     title=f"paper table ({scale_name} scale)")
+  saved = list(done) + list(earlier)
+  if saved:
+    report.write_json(os.path.join(out, "paper_table.json"), [r["results"] for r in saved],
                       metadata={r["row"]: {k: v for k, v in r.items() if k != "results"}
-                                for r in done})
-    print(table, flush=True)
-  return 0
+                                for r in saved})
+  print(table, flush=True)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,8 @@
     python benchmarks/train_throughput.py --out=train_throughput.md
     python benchmarks/train_throughput.py --config=tiny --batch_sizes=2 --image=64x80 \\
         --steps=2 --warmup=1        # a quick CPU smoke run
+    python benchmarks/train_throughput.py --row=gato --remat_layers=off,on --batch_sizes=32 \\
+        --dtypes=float32 --image=256x320   # the Gato-like row of the paper table
 
 For each (dtype, batch size) it jits ``SequenceAgent.train_step`` (Adam 1e-4, the training
 default) on synthetic device-resident batches of 6-frame windows at ``--image`` (default
@@ -18,6 +20,11 @@ default) on synthetic device-resident batches of 6-frame windows at ``--image`` 
 - memory: the compiled program's size (arguments + outputs + temporaries, from
   ``memory_analysis()``) and the device's ``peak_bytes_in_use`` so far in the process
   (cumulative over the configurations run before).
+
+``--row`` takes the model of a paper-table row (``configs.ablations``, e.g. ``gato``, ``bcz``)
+on the ``--config`` base; ``--remat_layers=off,on`` runs each configuration without and with
+recomputation of the transformer blocks in the backward pass (``Transformer.remat_layers``;
+default: as the config has it).
 
 Out-of-memory configurations are reported as OOM. Configurations are run small batches first,
 alternating dtypes, until ``--budget_s`` is spent; the rest are reported as skipped.
@@ -50,6 +57,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from robotics_transformer import configs, models
+from robotics_transformer.configs import ablations
 from robotics_transformer.configs.training import optimizer_config
 from robotics_transformer.sequence_agent import sequence_agent as agent_lib
 from robotics_transformer.sequence_agent import train_state as train_state_lib
@@ -63,6 +71,7 @@ class Row:
   dtype: str
   batch: int
   batches: str = "synthetic"
+  remat: str = "config"
   status: str = "ok"
   step_ms: float = float("nan")
   windows_per_s: float = float("nan")
@@ -72,6 +81,13 @@ class Row:
   program_gib: float = float("nan")
   device_peak_gib: float = float("nan")
   compile_s: float = float("nan")
+
+
+def remat_label(model_cfg) -> str:
+  """The table's remat column: "on"/"off", "-" for a model without a transformer."""
+  if model_cfg.get("num_layers") is None:
+    return "-"
+  return "on" if model_cfg.get("remat_layers", False) else "off"
 
 
 def synthetic_batch(network, model_cfg, batch: int, rng: np.random.Generator) -> dict:
@@ -134,9 +150,16 @@ class TrainSetup:
   state: Any
 
 
-def build_setup(config_name: str, image: tuple[int, int], dtype: str) -> TrainSetup:
-  m = configs.get_config(config_name).model
+def build_setup(config_name: str, image: tuple[int, int], dtype: str, row: str = "",
+                remat_layers: bool | None = None) -> TrainSetup:
+  """The ``config_name`` model (``row``'s edit of it when given) at ``image`` and ``dtype``;
+  ``remat_layers`` overrides the config's (None keeps it)."""
+  m = (ablations.get_config(row, config_name) if row else configs.get_config(config_name)).model
   m.dtype = dtype
+  if remat_layers is not None:
+    if m.get("num_layers") is None:
+      raise ValueError(f"--remat_layers: the {row or config_name} model has no transformer")
+    m.remat_layers = remat_layers
   m.image_height, m.image_width = image
   network = models.build_network(m)
   tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 1000, None)
@@ -161,7 +184,7 @@ def pipeline_row(setup: TrainSetup, compiled_step: Any, batch: int, steps: int, 
   data.batch_size = batch
   data.image_height, data.image_width = m.image_height, m.image_width
   data.time_sequence_length = m.time_sequence_length
-  row = Row(m.dtype, batch, batches="pipeline")
+  row = Row(m.dtype, batch, batches="pipeline", remat=remat_label(m))
   mesh = Mesh(np.asarray(jax.devices()[:1]), (sharding.BATCH_AXIS,))
   with pipeline.make_train_iterator(data, mesh=mesh,
                                     batch_axis=sharding.BATCH_AXIS) as iterator:
@@ -191,7 +214,7 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   """The synthetic row of one batch size, and its compiled train step (None if OOM)."""
   m, network, agent, state = setup.model, setup.network, setup.agent, setup.state
   dtype = m.dtype
-  row = Row(dtype, batch)
+  row = Row(dtype, batch, remat=remat_label(m))
   device = jax.devices()[0]
   try:
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
@@ -227,11 +250,11 @@ def fmt(x: float, spec: str) -> str:
 
 
 def table(rows: list[Row]) -> str:
-  header = ("| dtype | batch | batches | status | step ms | windows/s | TFLOP/step "
+  header = ("| dtype | batch | batches | remat | status | step ms | windows/s | TFLOP/step "
             "| peak TFLOP/s | MFU | program GiB | device peak GiB |")
-  lines = [header, "|" + " --- |" * 11]
+  lines = [header, "|" + " --- |" * 12]
   for r in rows:
-    lines.append(f"| {r.dtype} | {r.batch} | {r.batches} | {r.status} | "
+    lines.append(f"| {r.dtype} | {r.batch} | {r.batches} | {r.remat} | {r.status} | "
                  f"{fmt(r.step_ms, '.1f')} | {fmt(r.windows_per_s, '.1f')} | "
                  f"{fmt(r.tflop_per_step, '.4g')} | "
                  f"{fmt(r.peak_tflops, '.1f')} | {fmt(100 * r.mfu, '.1f')}"
@@ -245,6 +268,11 @@ def main() -> None:
                                    formatter_class=argparse.RawDescriptionHelpFormatter,
                                    epilog=__doc__.split("\n\n", 1)[1])
   parser.add_argument("--config", default="rt1", choices=configs.CONFIG_NAMES)
+  parser.add_argument("--row", default="", choices=("",) + ablations.ROWS,
+                      help="a paper-table row's model on the --config base (default: none)")
+  parser.add_argument("--remat_layers", default="config",
+                      help="comma list of off/on: runs each configuration per value "
+                      "('config': the config's setting)")
   parser.add_argument("--batch_sizes", default="32,64,128,256")
   parser.add_argument("--dtypes", default="bfloat16,float32")
   parser.add_argument("--image", default="300x300", help="input image HxW")
@@ -261,9 +289,15 @@ def main() -> None:
   image = tuple(int(v) for v in args.image.lower().split("x"))
   batches = [int(b) for b in args.batch_sizes.split(",")]
   dtypes = args.dtypes.split(",")
+  remat_values = {"config": None, "off": False, "on": True}
+  remats = args.remat_layers.split(",")
+  if any(r not in remat_values for r in remats):
+    parser.error(f"--remat_layers: expected a comma list of off/on (or 'config'), got "
+                 f"{args.remat_layers!r}")
   device = jax.devices()[0]
   title = (f"train_throughput: {datetime.date.today()}, {device.device_kind} "
-           f"({jax.device_count()} x {device.platform}), config {args.config}, images "
+           f"({jax.device_count()} x {device.platform}), config {args.config}"
+           f"{f' row {args.row}' if args.row else ''}, images "
            f"{image[0]} x {image[1]}, T=6, synthetic device-resident batches"
            f"{f' and the input pipeline reading {args.data}' if args.data else ''}, Adam, "
            f"median of {args.steps} steps after {args.warmup} warm-up, jax {jax.__version__}")
@@ -272,19 +306,24 @@ def main() -> None:
   rows, setups = [], {}
   for batch in batches:
     for dtype in dtypes:
-      if time.perf_counter() - start > args.budget_s:
-        rows.append(Row(dtype, batch, status="skipped (budget)"))
-        continue
-      if dtype not in setups:  # the train state does not depend on the batch size
-        setups[dtype] = build_setup(args.config, image, dtype)
-      setup = setups[dtype]
-      row, compiled_step = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
-      rows.append(row)
-      print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
-      if args.data and row.status == "ok":
-        rows.append(pipeline_row(setup, compiled_step, batch, args.steps, args.warmup,
-                                 args.data))
-        print(table(rows[-1:]).splitlines()[-1], flush=True)
+      for remat in remats:
+        if time.perf_counter() - start > args.budget_s:
+          rows.append(Row(dtype, batch, remat=remat, status="skipped (budget)"))
+          continue
+        if (dtype, remat) not in setups:  # the train state does not depend on the batch size
+          try:
+            setups[dtype, remat] = build_setup(args.config, image, dtype, args.row,
+                                               remat_values[remat])
+          except ValueError as e:
+            parser.error(str(e))
+        setup = setups[dtype, remat]
+        row, compiled_step = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
+        rows.append(row)
+        print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
+        if args.data and row.status == "ok":
+          rows.append(pipeline_row(setup, compiled_step, batch, args.steps, args.warmup,
+                                   args.data))
+          print(table(rows[-1:]).splitlines()[-1], flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")
   print("\n" + text)

@@ -102,6 +102,10 @@ class Transformer(nn.Module):
     vocab_size: output logits per position.
     return_attention_scores: also return each layer's attention probabilities.
     feed_forward_type: "dense" (the original's single Dense) or "swiglu" (RT-1-X).
+    remat_layers: recompute each block in the backward pass (``nn.remat``) instead of keeping
+      its activations: the [B, heads, S, S] attention tensors of all blocks are never live at
+      once (a 12-layer, 2,016-token Gato-like step at batch 32 needs ~134 GiB without it).
+      Same parameters and values; about a third more training FLOPs.
   """
 
   num_layers: int = 1
@@ -112,6 +116,7 @@ class Transformer(nn.Module):
   vocab_size: int = 256
   return_attention_scores: bool = False
   feed_forward_type: str = "dense"
+  remat_layers: bool = False
   dtype: Any = None
 
   @nn.compact
@@ -124,12 +129,14 @@ class Transformer(nn.Module):
     x = dense(self.feed_forward_size, "token_emb")(x)
     positions = jax.nn.one_hot(jnp.arange(seq_len), seq_len, dtype=x.dtype)
     x = x + dense(self.feed_forward_size, "position_emb")(positions)[None]
+    # argnum 3 is ``train`` (0 is the module): a Python bool, static under remat.
+    layer_class = (nn.remat(TransformerLayer, static_argnums=(3,)) if self.remat_layers
+                   else TransformerLayer)
     scores = []
     for i in range(self.num_layers):
-      x, s = TransformerLayer(self.layer_size, self.num_heads, self.feed_forward_size,
-                              self.dropout_rate, self.feed_forward_type, dtype=self.dtype,
-                              name=f"layer_{i}")(
-                                  x, attention_mask, train=train)
+      x, s = layer_class(self.layer_size, self.num_heads, self.feed_forward_size,
+                         self.dropout_rate, self.feed_forward_type, dtype=self.dtype,
+                         name=f"layer_{i}")(x, attention_mask, train)
       scores.append(s)
     logits = dense(self.vocab_size, "output_tokens")(x).astype(jnp.float32)
     if self.return_attention_scores:

@@ -99,6 +99,7 @@ class TransformerNetwork(nn.Module):
     crop_images: the original pad-then-crop augmentation inside the training call.
     return_attention_scores: add the transformer's attention probabilities to the outputs.
     feed_forward_type: the transformer's feed-forward, "dense" (RT-1) or "swiglu" (RT-1-X).
+    remat_layers: recompute transformer blocks in the backward pass (``Transformer``).
     image_padding: the EfficientNet's stride-2 padding, "keras" (RT-1) or "same" (RT-1-X).
     image_tokens_attend_actions: False for RT-1-X's attention mask (``make_attention_mask``).
     world_vector_bound: when set, ``world_vector`` is tokenized in [-bound, bound] (RT-1-X: 2)
@@ -124,6 +125,7 @@ class TransformerNetwork(nn.Module):
   crop_images: bool = True
   return_attention_scores: bool = False
   feed_forward_type: str = "dense"
+  remat_layers: bool = False
   image_padding: str = "keras"
   image_tokens_attend_actions: bool = True
   world_vector_bound: float | None = None
@@ -188,7 +190,8 @@ class TransformerNetwork(nn.Module):
         num_layers=self.num_layers, layer_size=self.layer_size, num_heads=self.num_heads,
         feed_forward_size=self.feed_forward_size, dropout_rate=self.dropout_rate,
         vocab_size=self.vocab_size, return_attention_scores=self.return_attention_scores,
-        feed_forward_type=self.feed_forward_type, dtype=self.dtype)
+        feed_forward_type=self.feed_forward_type, remat_layers=self.remat_layers,
+        dtype=self.dtype)
 
   def _check_observation(self, observations: Mapping[str, jax.Array], lead: int) -> None:
     for key in ("image", "natural_language_embedding"):

@@ -46,6 +46,8 @@ ITEMS = ("policy", "train", "data", "config")
 # Config fields a resumed run must share with the checkpoint (they define the state's layout
 # and meaning); the data pipeline checks its own fingerprint on restore.
 COMPATIBILITY_FIELDS = ("model", "train.optimizer", "train.accumulation_steps")
+# Leaves of those that change only how the step is computed, not the state: free to differ.
+COMPUTE_ONLY_FIELDS = ("model.remat_layers",)
 
 
 class ConfigMismatchError(ValueError):
@@ -70,7 +72,8 @@ def _flatten(tree: Any, prefix: str) -> dict[str, Any]:
 
 
 def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
-  """``"field: saved X, now Y"`` for every differing leaf of COMPATIBILITY_FIELDS."""
+  """``"field: saved X, now Y"`` for every differing leaf of COMPATIBILITY_FIELDS, less
+  COMPUTE_ONLY_FIELDS (e.g. turning ``model.remat_layers`` on to resume at a larger batch)."""
   # JSON round trip so tuples/lists and ConfigDict placeholders compare as stored.
   saved = json.loads(json.dumps(saved, default=str))
   current = json.loads(json.dumps(current, default=str))
@@ -78,7 +81,7 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
   for field in COMPATIBILITY_FIELDS:
     a = _flatten(_get_field(saved, field), field)
     b = _flatten(_get_field(current, field), field)
-    for key in sorted(set(a) | set(b)):
+    for key in sorted((set(a) | set(b)) - set(COMPUTE_ONLY_FIELDS)):
       if a.get(key, "<absent>") != b.get(key, "<absent>"):
         diffs.append(f"{key}: saved {a.get(key, '<absent>')!r}, now {b.get(key, '<absent>')!r}")
   return diffs

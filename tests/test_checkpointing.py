@@ -127,6 +127,12 @@ def test_config_mismatch_is_a_clear_error(tmp_path):
   other = make_config()
   other.train.num_train_steps = 99  # not a compatibility field: resuming may extend a run
   assert checkpointing.config_differences(make_config().to_dict(), other.to_dict()) == []
+  with other.unlocked():
+    other.model.remat_layers = True  # recomputation only: same state, may change on resume
+  assert checkpointing.config_differences(make_config().to_dict(), other.to_dict()) == []
+  other.model.num_layers = 3
+  assert checkpointing.config_differences(make_config().to_dict(), other.to_dict()) == [
+      "model.num_layers: saved 2, now 3"]
 
 
 def test_empty_workdir(tmp_path):

@@ -102,3 +102,49 @@ def test_too_few_demos_for_the_held_out_split_fail_before_any_work(pt, tmp_path,
     pt.main(["--scale=cpu", "--demos=10", f"--out={tmp_path}"])
   assert "--demos=10" in capsys.readouterr().err
   assert not (tmp_path / "demos").exists()
+
+
+def _summary(agent, successes):
+  episodes = [{"suite": "seen", "level": "all", "instruction": "pick apple", "skill": "pick",
+               "success": s, "mode": "success" if s else "timeout_no_progress", "length": 5,
+               "truncated": False, "task_displacement": 0.0, "other_displacement": 0.0}
+              for s in successes]
+  return evaluation.summarize(agent, episodes, 35)
+
+
+def test_a_failed_row_is_reported_and_the_others_still_run(pt, tmp_path, monkeypatch, capsys):
+  monkeypatch.setattr(pt.collect, "collect_demos", lambda *a, **k: types.SimpleNamespace(
+      dataset_dir=DATASET, episodes_written=48))
+  ran = []
+
+  def fake_run_row(run, config, scale, args, plan):
+    ran.append(run.name)
+    if run.name == "gato":
+      raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 133.93GiB"
+                         "\nallocator details")
+    return {"row": run.name, "results": _summary(run.name, (True, False)), "train_s": 1.0,
+            "steps": 2, "final_loss": 0.5, "params": 10, "latency_ms": 1.0,
+            "held_out": {"accuracy": 0.5}, "workdir": str(tmp_path / run.name),
+            "network": "N", "config": config.to_dict()}
+
+  monkeypatch.setattr(pt, "run_row", fake_run_row)
+  # An earlier run's finished row that this run does not ask for.
+  earlier = pt.training_config(pt.parse_run("no_history"), comparison.SCALES["cpu"],
+                               _args(), DATASET)
+  report.write_json(str(tmp_path / "paper_table.json"), [_summary("no_history", (True,))],
+                    metadata={"no_history": {"row": "no_history", "latency_ms": 2.0,
+                                             "config": earlier.to_dict()}})
+  status = pt.main(["--scale=cpu", "--rows=bcz,gato,rt1", "--demos=48", f"--out={tmp_path}"])
+  assert status == 1
+  assert ran == ["bcz", "gato", "rt1"]  # rt1 still ran after gato failed
+  table = (tmp_path / "paper_table.md").read_text()
+  assert "| bcz |" in table and "| rt1 |" in table and "| gato |" not in table
+  assert ("- gato: RuntimeError: RESOURCE_EXHAUSTED: Out of memory while trying to allocate "
+          "133.93GiB\n") in table
+  assert "row gato FAILED" in capsys.readouterr().err
+  saved = pt.finished_rows(str(tmp_path / "paper_table.json"))
+  assert sorted(r["row"] for r in saved.values()) == ["bcz", "no_history", "rt1"]
+  # The rerun retries only gato: bcz, rt1 come from the JSON.
+  ran.clear()
+  pt.main(["--scale=cpu", "--rows=bcz,gato,rt1", "--demos=48", f"--out={tmp_path}"])
+  assert ran == ["gato"]

@@ -2,6 +2,7 @@
 MultiHeadAttention, one linear feed-forward, residuals, no final LayerNorm)."""
 
 import jax
+from jax import ad_checkpoint
 import jax.numpy as jnp
 import numpy as np
 
@@ -71,3 +72,55 @@ def test_dropout_only_in_training():
   b = model.apply(variables, x, mask, train=True, rngs={"dropout": jax.random.PRNGKey(3)})
   np.testing.assert_array_equal(np.asarray(a), np.asarray(model.apply(variables, x, mask)))
   assert not np.allclose(np.asarray(a), np.asarray(b))
+
+
+def _loss_and_grads(remat_layers, x, mask, variables):
+  model = Transformer(num_layers=3, layer_size=4, num_heads=2, feed_forward_size=8,
+                      dropout_rate=0.3, vocab_size=5, remat_layers=remat_layers)
+  loss = lambda v: jnp.mean(model.apply(v, x, mask, train=True,
+                                        rngs={"dropout": jax.random.PRNGKey(7)}) ** 2)
+  return jax.jit(jax.value_and_grad(loss))(variables)
+
+
+def test_remat_layers_keeps_parameters_values_and_gradients():
+  x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 9, 6)), jnp.float32)
+  mask = jnp.tril(jnp.ones((9, 9)))
+  plain = Transformer(num_layers=3, layer_size=4, num_heads=2, feed_forward_size=8,
+                      dropout_rate=0.3, vocab_size=5)
+  variables = plain.init(jax.random.PRNGKey(0), x, mask)
+  remat = plain.clone(remat_layers=True)
+  remat_variables = remat.init(jax.random.PRNGKey(0), x, mask)
+  assert (jax.tree_util.tree_map(jnp.shape, remat_variables)
+          == jax.tree_util.tree_map(jnp.shape, variables))  # same names: checkpoints load
+  loss, grads = _loss_and_grads(False, x, mask, variables)
+  remat_loss, remat_grads = _loss_and_grads(True, x, mask, variables)
+  # Same dropout masks in the recomputation, so training is the same function.
+  np.testing.assert_allclose(float(remat_loss), float(loss), rtol=1e-6)
+  jax.tree_util.tree_map(
+      lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5,
+                                              atol=1e-7), remat_grads, grads)
+
+
+def test_remat_layers_saves_no_attention_tensors_for_the_backward_pass(capsys):
+  """What autodiff keeps from the forward pass (``jax.ad_checkpoint.print_saved_residuals``):
+  without recomputation every block's [B, heads, S, S] attention tensors, with it none (the
+  blocks' inputs are kept and the rest recomputed)."""
+  s = 12
+  x = jnp.zeros((2, s, 16), jnp.float32)
+  mask = jnp.tril(jnp.ones((s, s)))
+  attention_shape = "[2,4,12,12]"
+
+  def saved_attention_tensors(remat_layers):
+    model = Transformer(num_layers=3, layer_size=8, num_heads=4, feed_forward_size=16,
+                        dropout_rate=0.1, vocab_size=5, remat_layers=remat_layers)
+    variables = model.init(jax.random.PRNGKey(0), x, mask)
+    loss = lambda v: jnp.sum(model.apply(v, x, mask, train=True,
+                                         rngs={"dropout": jax.random.PRNGKey(1)}))
+    capsys.readouterr()
+    ad_checkpoint.print_saved_residuals(loss, variables)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines, "print_saved_residuals printed nothing"
+    return sum(attention_shape in line for line in lines)
+
+  assert saved_attention_tensors(False) >= 3  # at least one per block
+  assert saved_attention_tensors(True) == 0

@@ -116,4 +116,4 @@ class GatoNetwork(AutoregressiveTransformerNetwork):
         num_layers=self.num_layers, layer_size=self.layer_size, num_heads=self.num_heads,
         feed_forward_size=self.feed_forward_size, dropout_rate=self.dropout_rate,
         vocab_size=self.vocab_size, return_attention_scores=self.return_attention_scores,
-        dtype=self.dtype)
+        remat_layers=self.remat_layers, dtype=self.dtype)

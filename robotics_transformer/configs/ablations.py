@@ -51,6 +51,9 @@ def _gato(m, full):
   m.image_resolution = 288 if full else 96
   if full:
     m.num_layers = 12
+    # 12 x [32, 8, 2016, 2016] float32 attention tensors: ~134 GiB at batch 32 without
+    # recomputation (OOM on an H200); with it one block's are live at a time.
+    m.remat_layers = True
   else:
     m.num_layers, m.num_heads, m.feed_forward_size = 6, 4, 128
   for key in ("use_token_learner", "num_image_tokens", "image_model_variant",

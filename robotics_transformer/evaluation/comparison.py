@@ -11,6 +11,7 @@ datasets differ.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Mapping, Sequence
 
@@ -163,14 +164,24 @@ def random_observation(policy: SequencePolicy, batch: int = 1) -> dict:
 def check_policy_runs_network(policy: SequencePolicy) -> None:
   """Raises unless ``policy.step`` gives the network's own ``infer_step`` actions (a policy
   that calls ``TransformerNetwork.infer_step`` on a subclass would silently decode an
-  auto-regressive or continuous model as RT-1)."""
+  auto-regressive or continuous model as RT-1).
+
+  Both sides are jitted and traced with float32 matmuls (``jax.default_matmul_precision``):
+  an eager reference against the jitted policy differs on a GPU by TF32 rounding and fusion,
+  enough to flip an arg-max token (a trained rt1 row failed the eager version of this check
+  on 'world_vector' on an H200).
+  """
   obs, state = random_observation(policy), policy.initial_state(1)
-  got, _ = policy.step(state, obs)
-  want, _, _ = policy.network.apply(policy.variables, obs, state, method="infer_step")
+  infer_step = jax.jit(functools.partial(policy.network.apply, method="infer_step"))
+  with jax.default_matmul_precision("float32"):
+    got, _ = policy.step(state, obs)
+    want, _, _ = infer_step(policy.variables, obs, state)
   for key in want:
-    if not np.allclose(np.asarray(got[key]), np.asarray(want[key]), atol=1e-5):
+    got_key, want_key = np.asarray(got[key]), np.asarray(want[key])
+    if not np.allclose(got_key, want_key, atol=1e-5):
       raise RuntimeError(f"SequencePolicy.step of {type(policy.network).__name__} differs from "
-                         f"its infer_step on {key!r}: the policy does not dispatch to the "
+                         f"its infer_step on {key!r} (policy {got_key.tolist()}, network "
+                         f"{want_key.tolist()}): the policy does not dispatch to the "
                          "network's own infer_step")
 
 
