@@ -1,5 +1,6 @@
 """benchmarks/train_throughput.py: the FLOP count behind its MFU column, checked against the
-closed-form FLOPs of a matmul and of a convolution (2 per multiply-add)."""
+closed-form FLOPs of a matmul and of a convolution (2 per multiply-add), and the model its
+--row / --remat_layers flags select."""
 
 import jax
 import jax.numpy as jnp
@@ -33,3 +34,13 @@ def test_step_flops_counts_a_convolution(tt):
   expected = 2 * out_positions * c_out * c_in * kernel * kernel
   # XLA may add the output's element count (the accumulations' adds); allow for that only.
   assert expected <= tt.step_flops(lowered) <= expected + out_positions * c_out
+
+
+def test_row_and_remat_select_the_model(tt):
+  setup = tt.build_setup("tiny", (32, 40), "float32", row="gato", remat_layers=True)
+  assert setup.model.architecture == "gato" and setup.network.remat_layers is True
+  assert tt.remat_label(setup.model) == "on"
+  setup = tt.build_setup("tiny", (32, 40), "float32")  # the config's own setting: off
+  assert tt.remat_label(setup.model) == "off" and not setup.network.remat_layers
+  with pytest.raises(ValueError, match="the bcz model has no transformer"):
+    tt.build_setup("tiny", (32, 40), "float32", row="bcz", remat_layers=True)
