@@ -160,6 +160,8 @@ def run_row(run: Run, config: ml_collections.ConfigDict, scale: comparison.Scale
   """Trains ``run`` with its ``config`` (``training_config``), evaluates and times it."""
   workdir = os.path.join(args.out, run.name.replace(":", "_"))
   trained = comparison.train_model(config, workdir, progress=args.progress)
+  print(f"row {run.name}: trained to step {trained.steps} in {trained.train_s:.0f} s "
+        f"(final loss {trained.final_loss})", flush=True)  # logged before evaluation can fail
   policy = trained.policy
   comparison.check_policy_runs_network(policy)
   results = evaluation.evaluate_policy(
