@@ -66,6 +66,7 @@ from robotics_transformer.data import config as data_config
 from robotics_transformer.evaluation import comparison
 from robotics_transformer.evaluation import core as evaluation
 from robotics_transformer.evaluation import report
+from robotics_transformer.sequence_agent import checkpointing
 from robotics_transformer.sequence_agent.sequence_policy import load_policy
 from robotics_transformer.sim import collect, suites
 from robotics_transformer.summary import count_parameters
@@ -141,12 +142,18 @@ def training_config(run: Run, scale: comparison.Scale, args, dataset_dir: str):
 
 
 def config_key(config) -> str:
-  """A row's training config as canonical JSON, less its ``name`` and checkpoint cadence: equal
-  keys = the same training run (e.g. ``no_pretraining`` and ``rt1`` without
+  """A row's training config as canonical JSON, less its ``name``, checkpoint cadence and
+  compute-only fields (``checkpointing.COMPUTE_ONLY_FIELDS``, e.g. ``model.remat_layers``):
+  equal keys = the same training run (e.g. ``no_pretraining`` and ``rt1`` without
   ``--pretrained_efficientnet``)."""
   as_dict = json.loads(json.dumps(config.to_dict()))
   as_dict.pop("name", None)
-  as_dict.get("train", {}).pop("checkpoint_every_steps", None)
+  for dotted in ("train.checkpoint_every_steps",) + checkpointing.COMPUTE_ONLY_FIELDS:
+    *parents, leaf = dotted.split(".")
+    node = as_dict
+    for part in parents:
+      node = node.get(part, {})
+    node.pop(leaf, None)
   return json.dumps(as_dict, sort_keys=True)
 
 

@@ -105,7 +105,8 @@ class Transformer(nn.Module):
     remat_layers: recompute each block in the backward pass (``nn.remat``) instead of keeping
       its activations: the [B, heads, S, S] attention tensors of all blocks are never live at
       once (a 12-layer, 2,016-token Gato-like step at batch 32 needs ~134 GiB without it).
-      Same parameters and values; about a third more training FLOPs.
+      Same parameters and values; ~25-30% more training FLOPs (lowered counts, tiny and
+      rt1-scale Gato-like).
   """
 
   num_layers: int = 1

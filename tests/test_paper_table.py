@@ -50,6 +50,14 @@ def test_same_training_run_detection(pt):
   # The checkpoint cadence changes when a run saves, not what it trains: a run resumed with
   # another --checkpoint_every is the same row.
   assert _key(pt, "rt1", checkpoint_every=100) == _key(pt, "rt1")
+  # Recomputing transformer blocks changes memory, not the run.
+  plain = pt.training_config(pt.parse_run("gato"), comparison.SCALES["gpu"], _args(), DATASET)
+  assert plain.model.remat_layers  # on for the full-size Gato-like row
+  flipped = plain.copy_and_resolve_references()
+  flipped.model.remat_layers = False
+  assert pt.config_key(flipped) == pt.config_key(plain)
+  flipped.model.num_layers = 6
+  assert pt.config_key(flipped) != pt.config_key(plain)
   assert _key(pt, "rt1", steps=50) != _key(pt, "rt1")
 
 
