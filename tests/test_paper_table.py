@@ -50,6 +50,7 @@ def test_same_training_run_detection(pt):
   # The checkpoint cadence changes when a run saves, not what it trains: a run resumed with
   # another --checkpoint_every is the same row.
   assert _key(pt, "rt1", checkpoint_every=100) == _key(pt, "rt1")
+  assert _key(pt, "rt1", steps=50) != _key(pt, "rt1")
   # Recomputing transformer blocks changes memory, not the run.
   plain = pt.training_config(pt.parse_run("gato"), comparison.SCALES["gpu"], _args(), DATASET)
   assert plain.model.remat_layers  # on for the full-size Gato-like row
@@ -58,7 +59,6 @@ def test_same_training_run_detection(pt):
   assert pt.config_key(flipped) == pt.config_key(plain)
   flipped.model.num_layers = 6
   assert pt.config_key(flipped) != pt.config_key(plain)
-  assert _key(pt, "rt1", steps=50) != _key(pt, "rt1")
 
 
 def test_row_training_data(pt):
@@ -75,15 +75,19 @@ def test_row_training_data(pt):
   assert config("rt1").data.held_out_instructions == ()
 
 
-def test_finished_rows_read_back(pt, tmp_path):
+def _summary(agent, successes):
   episodes = [{"suite": "seen", "level": "all", "instruction": "pick apple", "skill": "pick",
                "success": s, "mode": "success" if s else "timeout_no_progress", "length": 5,
                "truncated": False, "task_displacement": 0.0, "other_displacement": 0.0}
-              for s in (True, False, False, False)]
-  results = evaluation.summarize("rt1", episodes, 35)
+              for s in successes]
+  return evaluation.summarize(agent, episodes, 35)
+
+
+def test_finished_rows_read_back(pt, tmp_path):
+  results = _summary("rt1", (True, False, False, False))
   config = pt.training_config(pt.parse_run("rt1"), comparison.SCALES["cpu"], _args(), DATASET)
   path = str(tmp_path / "paper_table.json")
-  reused = evaluation.summarize("data:100", episodes, 35)
+  reused = _summary("data:100", (True, False, False, False))
   report.write_json(path, [results, reused], metadata={
       "rt1": {"row": "rt1", "latency_ms": 3.0, "config": config.to_dict()},
       "data:100": {"row": "data:100", "same_as": "rt1", "latency_ms": 3.0,
@@ -110,14 +114,6 @@ def test_too_few_demos_for_the_held_out_split_fail_before_any_work(pt, tmp_path,
     pt.main(["--scale=cpu", "--demos=10", f"--out={tmp_path}"])
   assert "--demos=10" in capsys.readouterr().err
   assert not (tmp_path / "demos").exists()
-
-
-def _summary(agent, successes):
-  episodes = [{"suite": "seen", "level": "all", "instruction": "pick apple", "skill": "pick",
-               "success": s, "mode": "success" if s else "timeout_no_progress", "length": 5,
-               "truncated": False, "task_displacement": 0.0, "other_displacement": 0.0}
-              for s in successes]
-  return evaluation.summarize(agent, episodes, 35)
 
 
 def test_a_failed_row_is_reported_and_the_others_still_run(pt, tmp_path, monkeypatch, capsys):

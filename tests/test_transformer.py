@@ -74,9 +74,7 @@ def test_dropout_only_in_training():
   assert not np.allclose(np.asarray(a), np.asarray(b))
 
 
-def _loss_and_grads(remat_layers, x, mask, variables):
-  model = Transformer(num_layers=3, layer_size=4, num_heads=2, feed_forward_size=8,
-                      dropout_rate=0.3, vocab_size=5, remat_layers=remat_layers)
+def _loss_and_grads(model, x, mask, variables):
   loss = lambda v: jnp.mean(model.apply(v, x, mask, train=True,
                                         rngs={"dropout": jax.random.PRNGKey(7)}) ** 2)
   return jax.jit(jax.value_and_grad(loss))(variables)
@@ -92,8 +90,8 @@ def test_remat_layers_keeps_parameters_values_and_gradients():
   remat_variables = remat.init(jax.random.PRNGKey(0), x, mask)
   assert (jax.tree_util.tree_map(jnp.shape, remat_variables)
           == jax.tree_util.tree_map(jnp.shape, variables))  # same names: checkpoints load
-  loss, grads = _loss_and_grads(False, x, mask, variables)
-  remat_loss, remat_grads = _loss_and_grads(True, x, mask, variables)
+  loss, grads = _loss_and_grads(plain, x, mask, variables)
+  remat_loss, remat_grads = _loss_and_grads(remat, x, mask, variables)
   # Same dropout masks in the recomputation, so training is the same function.
   np.testing.assert_allclose(float(remat_loss), float(loss), rtol=1e-6)
   jax.tree_util.tree_map(
