@@ -85,6 +85,45 @@ def test_check_policy_runs_network():
     comparison.check_policy_runs_network(_FakePolicy(network_offset=0.1))
 
 
+class _TokenNetwork:
+  """A two-bin, one-dimension tokenized network: token = argmax(logits), action = token."""
+
+  def __init__(self, logits):
+    self.logits = np.asarray(logits, np.float32).reshape(1, 1, 2)
+
+  def apply(self, variables, obs, state, method):
+    assert method == "infer_step"
+    token = self.logits.argmax(-1).astype(np.int32)
+    return ({"gripper": token.astype(np.float32)}, state,
+            {"action_logits": self.logits, "action_tokens": token})
+
+
+class _TokenPolicy(_FakePolicy):
+  """Its own step decodes ``policy_logits`` (as a second compilation of the network would)."""
+
+  def __init__(self, policy_logits, network_logits):
+    super().__init__()
+    self.network, self.own = _TokenNetwork(network_logits), _TokenNetwork(policy_logits)
+
+  def step_with_info(self, state, obs):
+    return self.own.apply(self.variables, obs, state, method="infer_step")
+
+
+def test_check_policy_runs_network_tolerates_only_near_tie_token_flips():
+  # Logits 1e-4 apart around a tie: the tokens flip (0 vs 1), the check accepts it.
+  comparison.check_policy_runs_network(_TokenPolicy([2.0, 2.00005], [2.00005, 2.0]))
+  with pytest.raises(RuntimeError, match=r"action_logits differ by up to 0.5"):
+    comparison.check_policy_runs_network(_TokenPolicy([2.0, 2.5], [2.5, 2.0]))
+  # Logits that agree but a flipped token that is no tie (a different decoding rule).
+  class _WrongDecode(_TokenPolicy):
+    def step_with_info(self, state, obs):
+      actions, state, info = super().step_with_info(state, obs)
+      return ({"gripper": 1.0 - actions["gripper"]}, state,
+              dict(info, action_tokens=1 - info["action_tokens"]))
+  with pytest.raises(RuntimeError, match=r"token \(0, 0\) differs \(0 vs 1\) and is not a near-tie"):
+    comparison.check_policy_runs_network(_WrongDecode([1.0, 3.0], [1.0, 3.0]))
+
+
 def test_latency_runs_warmups_plus_iters_on_the_policy_shapes():
   policy = _FakePolicy()
   assert comparison.latency_ms(policy, 4) >= 0.0

@@ -161,28 +161,66 @@ def random_observation(policy: SequencePolicy, batch: int = 1) -> dict:
                                                           jax.numpy.float32)}
 
 
+def _near_tie_flips(got_info: dict, want_info: dict, rtol: float = 1e-3) -> str | None:
+  """None when the two steps' ``action_logits`` agree to ``rtol`` of their scale and every
+  token where their ``action_tokens`` differ is a near-tie of both logit rows; else why not."""
+  if "action_logits" not in got_info or "action_logits" not in want_info:
+    return "no action_logits to compare"
+  got_logits = np.asarray(got_info["action_logits"], np.float64)
+  want_logits = np.asarray(want_info["action_logits"], np.float64)
+  if got_logits.shape != want_logits.shape:
+    return f"action_logits shapes differ ({got_logits.shape} vs {want_logits.shape})"
+  tol = rtol * max(1.0, float(np.abs(want_logits).max()))
+  worst = float(np.abs(got_logits - want_logits).max())
+  if worst > tol:
+    return f"action_logits differ by up to {worst:.3g} (tolerance {tol:.3g})"
+  got_tokens = np.asarray(got_info["action_tokens"])
+  want_tokens = np.asarray(want_info["action_tokens"])
+  for index in zip(*(axis.tolist() for axis in np.nonzero(got_tokens != want_tokens))):
+    a, b = int(got_tokens[index]), int(want_tokens[index])
+    for logits in (got_logits[index], want_logits[index]):
+      if abs(logits[a] - logits[b]) > tol:
+        return (f"token {index} differs ({a} vs {b}) and is not a near-tie "
+                f"(logit gap {abs(logits[a] - logits[b]):.3g} > {tol:.3g})")
+  return None
+
+
 def check_policy_runs_network(policy: SequencePolicy) -> None:
   """Raises unless ``policy.step`` gives the network's own ``infer_step`` actions (a policy
   that calls ``TransformerNetwork.infer_step`` on a subclass would silently decode an
   auto-regressive or continuous model as RT-1).
 
-  Both sides are jitted and traced with float32 matmuls (``jax.default_matmul_precision``):
-  an eager reference against the jitted policy differs on a GPU by TF32 rounding and fusion,
-  enough to flip an arg-max token (a trained rt1 row failed the eager version of this check
-  on 'world_vector' on an H200).
+  Both sides are jitted and traced with float32 matmuls (``jax.default_matmul_precision``);
+  on a GPU two compilations of one network can still round differently (autotuned kernels),
+  enough to flip an arg-max token where two bins tie (a trained rt1 row failed an exact
+  version of this check on 'world_vector' on an H200). Actions that differ are therefore
+  accepted only when the policy reports its step's ``action_logits``/``action_tokens``
+  (``step_with_info``), the logits agree with the network's to 1e-3 of their scale and each
+  differing token is a near-tie (``_near_tie_flips``). Continuous actions get the same
+  relative tolerance.
   """
   obs, state = random_observation(policy), policy.initial_state(1)
   infer_step = jax.jit(functools.partial(policy.network.apply, method="infer_step"))
   with jax.default_matmul_precision("float32"):
-    got, _ = policy.step(state, obs)
-    want, _, _ = infer_step(policy.variables, obs, state)
+    if hasattr(policy, "step_with_info"):
+      got, _, got_info = policy.step_with_info(state, obs)
+    else:
+      (got, _), got_info = policy.step(state, obs), {}
+    want, _, want_info = infer_step(policy.variables, obs, state)
+  mismatched = []
   for key in want:
-    got_key, want_key = np.asarray(got[key]), np.asarray(want[key])
-    if not np.allclose(got_key, want_key, atol=1e-5):
-      raise RuntimeError(f"SequencePolicy.step of {type(policy.network).__name__} differs from "
-                         f"its infer_step on {key!r} (policy {got_key.tolist()}, network "
-                         f"{want_key.tolist()}): the policy does not dispatch to the "
-                         "network's own infer_step")
+    got_key = np.asarray(got[key], np.float64)
+    want_key = np.asarray(want[key], np.float64)
+    scale = max(1.0, float(np.abs(want_key).max(initial=0.0)))
+    if not np.allclose(got_key, want_key, rtol=1e-3, atol=1e-5 * scale):
+      mismatched.append(f"{key!r} (policy {got_key.tolist()}, network {want_key.tolist()})")
+  if not mismatched:
+    return
+  why = _near_tie_flips(got_info, want_info)
+  if why is not None:
+    raise RuntimeError(f"SequencePolicy.step of {type(policy.network).__name__} differs from "
+                       f"its infer_step on {', '.join(mismatched)}; {why}: the policy does "
+                       "not dispatch to the network's own infer_step")
 
 
 def latency_ms(policy: SequencePolicy, iters: int) -> float:
