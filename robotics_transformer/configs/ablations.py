@@ -52,7 +52,8 @@ def _gato(m, full):
   if full:
     m.num_layers = 12
     # 12 x [32, 8, 2016, 2016] float32 attention tensors: ~134 GiB at batch 32 without
-    # recomputation (OOM on an H200); with it one block's are live at a time.
+    # recomputation (OOM on an H200); with it one block's are live at a time (58.4 GiB peak,
+    # 691 ms per step on an H100: WORKSPACE_NOTES "Baselines and ablations").
     m.remat_layers = True
   else:
     m.num_layers, m.num_heads, m.feed_forward_size = 6, 4, 128
