@@ -176,7 +176,7 @@ def _near_tie_flips(got_info: dict, want_info: dict, rtol: float = 1e-3) -> str 
     return f"action_logits differ by up to {worst:.3g} (tolerance {tol:.3g})"
   got_tokens = np.asarray(got_info["action_tokens"])
   want_tokens = np.asarray(want_info["action_tokens"])
-  for index in zip(*(axis.tolist() for axis in np.nonzero(got_tokens != want_tokens))):
+  for index in map(tuple, np.argwhere(got_tokens != want_tokens).tolist()):
     a, b = int(got_tokens[index]), int(want_tokens[index])
     for logits in (got_logits[index], want_logits[index]):
       if abs(logits[a] - logits[b]) > tol:
