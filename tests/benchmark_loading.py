@@ -11,7 +11,9 @@ BENCHMARKS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 
 @contextlib.contextmanager
 def benchmark_module(name: str):
-  """``benchmarks/<name>.py`` as a module for the duration of the context."""
+  """``benchmarks/<name>.py`` as a module for the duration of the context (with benchmarks/ on
+  ``sys.path``, as when the script runs, for its ``records`` import)."""
+  sys.path.insert(0, BENCHMARKS)
   spec = importlib.util.spec_from_file_location(f"{name}_under_test",
                                                 os.path.join(BENCHMARKS, f"{name}.py"))
   module = importlib.util.module_from_spec(spec)
@@ -21,3 +23,4 @@ def benchmark_module(name: str):
     yield module
   finally:
     del sys.modules[spec.name]
+    sys.path.remove(BENCHMARKS)

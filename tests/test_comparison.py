@@ -124,6 +124,20 @@ def test_check_policy_runs_network_tolerates_only_near_tie_token_flips():
     comparison.check_policy_runs_network(_WrongDecode([1.0, 3.0], [1.0, 3.0]))
 
 
+def test_compare_policy_to_network_reports_the_logit_gap_and_the_flips():
+  # Logits [2.0, 2.5] vs [2.5, 2.0]: max |diff| 0.5 over the scale max(1, 2.5) = 0.2; one flip.
+  found = comparison.compare_policy_to_network(_TokenPolicy([2.0, 2.5], [2.5, 2.0]))
+  assert found.mismatched and found.mismatched[0].startswith("'gripper'")
+  assert found.logit_diff == pytest.approx(0.5 / 2.5)
+  assert found.flipped_tokens == 1 and not found.ok
+  tie = comparison.compare_policy_to_network(_TokenPolicy([2.0, 2.00005], [2.00005, 2.0]))
+  assert tie.ok and tie.flipped_tokens == 1 and tie.near_tie_failure is None
+  assert tie.logit_diff == pytest.approx(5e-5 / 2.00005, rel=1e-2)
+  same = comparison.compare_policy_to_network(_FakePolicy())   # continuous, no logits
+  assert same.ok and same.mismatched == () and same.logit_diff is None
+  assert same.flipped_tokens == 0
+
+
 def test_latency_runs_warmups_plus_iters_on_the_policy_shapes():
   policy = _FakePolicy()
   assert comparison.latency_ms(policy, 4) >= 0.0
