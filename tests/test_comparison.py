@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from fake_policy import FakePolicy, TokenPolicy, WrongDecodePolicy
 from robotics_transformer.data import config as data_config
 from robotics_transformer.evaluation import comparison
 
@@ -52,94 +53,38 @@ def test_training_config_overrides_and_errors():
     comparison.training_config("rt1", scale, _datasets(), checkpoint_every=-1)
 
 
-class _FakeNetwork:
-  def __init__(self, offset):
-    self.offset = offset
-
-  def apply(self, variables, obs, state, method):
-    assert method == "infer_step"
-    return {"world_vector": np.full((1, 3), 0.5 + self.offset, np.float32)}, state, {}
-
-
-class _FakePolicy:
-  """The policy surface the checks use: image_shape, initial_state, step, network, variables."""
-
-  image_shape = (4, 5, 3)
-  variables = {}
-
-  def __init__(self, network_offset=0.0):
-    self.network = _FakeNetwork(network_offset)
-    self.observations = []
-
-  def initial_state(self, batch):
-    return np.zeros(batch, np.int32)
-
-  def step(self, state, obs):
-    self.observations.append(obs)
-    return {"world_vector": np.full((1, 3), 0.5, np.float32)}, state + 1
-
-
 def test_check_policy_runs_network():
-  comparison.check_policy_runs_network(_FakePolicy())
+  comparison.check_policy_runs_network(FakePolicy())
   with pytest.raises(RuntimeError, match="differs from its infer_step on 'world_vector'"):
-    comparison.check_policy_runs_network(_FakePolicy(network_offset=0.1))
-
-
-class _TokenNetwork:
-  """A two-bin, one-dimension tokenized network: token = argmax(logits), action = token."""
-
-  def __init__(self, logits):
-    self.logits = np.asarray(logits, np.float32).reshape(1, 1, 2)
-
-  def apply(self, variables, obs, state, method):
-    assert method == "infer_step"
-    token = self.logits.argmax(-1).astype(np.int32)
-    return ({"gripper": token.astype(np.float32)}, state,
-            {"action_logits": self.logits, "action_tokens": token})
-
-
-class _TokenPolicy(_FakePolicy):
-  """Its own step decodes ``policy_logits`` (as a second compilation of the network would)."""
-
-  def __init__(self, policy_logits, network_logits):
-    super().__init__()
-    self.network, self.own = _TokenNetwork(network_logits), _TokenNetwork(policy_logits)
-
-  def step_with_info(self, state, obs):
-    return self.own.apply(self.variables, obs, state, method="infer_step")
+    comparison.check_policy_runs_network(FakePolicy(network_offset=0.1))
 
 
 def test_check_policy_runs_network_tolerates_only_near_tie_token_flips():
   # Logits 1e-4 apart around a tie: the tokens flip (0 vs 1), the check accepts it.
-  comparison.check_policy_runs_network(_TokenPolicy([2.0, 2.00005], [2.00005, 2.0]))
+  comparison.check_policy_runs_network(TokenPolicy([2.0, 2.00005], [2.00005, 2.0]))
   with pytest.raises(RuntimeError, match=r"action_logits differ by up to 0.5"):
-    comparison.check_policy_runs_network(_TokenPolicy([2.0, 2.5], [2.5, 2.0]))
+    comparison.check_policy_runs_network(TokenPolicy([2.0, 2.5], [2.5, 2.0]))
   # Logits that agree but a flipped token that is no tie (a different decoding rule).
-  class _WrongDecode(_TokenPolicy):
-    def step_with_info(self, state, obs):
-      actions, state, info = super().step_with_info(state, obs)
-      return ({"gripper": 1.0 - actions["gripper"]}, state,
-              dict(info, action_tokens=1 - info["action_tokens"]))
   with pytest.raises(RuntimeError, match=r"token \(0, 0\) differs \(0 vs 1\) and is not a near-tie"):
-    comparison.check_policy_runs_network(_WrongDecode([1.0, 3.0], [1.0, 3.0]))
+    comparison.check_policy_runs_network(WrongDecodePolicy([1.0, 3.0], [1.0, 3.0]))
 
 
 def test_compare_policy_to_network_reports_the_logit_gap_and_the_flips():
   # Logits [2.0, 2.5] vs [2.5, 2.0]: max |diff| 0.5 over the scale max(1, 2.5) = 0.2; one flip.
-  found = comparison.compare_policy_to_network(_TokenPolicy([2.0, 2.5], [2.5, 2.0]))
+  found = comparison.compare_policy_to_network(TokenPolicy([2.0, 2.5], [2.5, 2.0]))
   assert found.mismatched and found.mismatched[0].startswith("'gripper'")
   assert found.logit_diff == pytest.approx(0.5 / 2.5)
   assert found.flipped_tokens == 1 and not found.ok
-  tie = comparison.compare_policy_to_network(_TokenPolicy([2.0, 2.00005], [2.00005, 2.0]))
+  tie = comparison.compare_policy_to_network(TokenPolicy([2.0, 2.00005], [2.00005, 2.0]))
   assert tie.ok and tie.flipped_tokens == 1 and tie.near_tie_failure is None
   assert tie.logit_diff == pytest.approx(5e-5 / 2.00005, rel=1e-2)
-  same = comparison.compare_policy_to_network(_FakePolicy())   # continuous, no logits
+  same = comparison.compare_policy_to_network(FakePolicy())   # continuous, no logits
   assert same.ok and same.mismatched == () and same.logit_diff is None
   assert same.flipped_tokens == 0
 
 
 def test_latency_runs_warmups_plus_iters_on_the_policy_shapes():
-  policy = _FakePolicy()
+  policy = FakePolicy()
   assert comparison.latency_ms(policy, 4) >= 0.0
   assert len(policy.observations) == 3 + 4
   obs = policy.observations[0]

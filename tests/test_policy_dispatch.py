@@ -1,10 +1,10 @@
 """benchmarks/policy_dispatch.py: its verdict per row follows the comparison (a policy that
 decodes its own way fails and sets the exit status), errors are rows, bad flags are refused."""
 
-import numpy as np
 import pytest
 
 from benchmark_loading import benchmark_module
+from fake_policy import TokenPolicy, WrongDecodePolicy
 
 
 @pytest.fixture(scope="module")
@@ -13,41 +13,10 @@ def pd():
     yield module
 
 
-class _Network:
-  """One tokenized dimension with two bins: token = argmax(logits + shift)."""
-
-  def __init__(self, logits, flip=False):
-    self.logits, self.flip = np.asarray(logits, np.float32).reshape(1, 1, 2), flip
-
-  def apply(self, variables, obs, state, method):
-    assert method == "infer_step"
-    token = self.logits.argmax(-1).astype(np.int32)
-    if self.flip:
-      token = 1 - token
-    return ({"gripper": token.astype(np.float32)}, state,
-            {"action_logits": self.logits, "action_tokens": token})
-
-
-class _Policy:
-  image_shape = (4, 5, 3)
-  variables = {}
-
-  def __init__(self, flip):
-    self.network, self.own = _Network([1.0, 3.0]), _Network([1.0, 3.0], flip=flip)
-
-  def initial_state(self, batch):
-    return np.zeros(batch, np.int32)
-
-  def step_with_info(self, state, obs):
-    return self.own.apply(self.variables, obs, state, method="infer_step")
-
-  def step(self, state, obs):
-    actions, state, _ = self.step_with_info(state, obs)
-    return actions, state
-
-
 def test_a_policy_that_decodes_its_own_way_fails_the_row(pd, monkeypatch, tmp_path):
-  monkeypatch.setattr(pd, "row_policy", lambda row, *a: _Policy(flip=(row == "bcz")))
+  def row_policy(row, *args):
+    return (WrongDecodePolicy if row == "bcz" else TokenPolicy)([1.0, 3.0], [1.0, 3.0])
+  monkeypatch.setattr(pd, "row_policy", row_policy)
   out = tmp_path / "dispatch.md"
   status = pd.main(["--rows=rt1,bcz", "--base=tiny", "--image=4x5", "--latency_iters=1",
                     f"--out={out}"])
@@ -64,7 +33,7 @@ def test_a_row_that_raises_is_reported_and_the_rest_run(pd, monkeypatch, tmp_pat
   def row_policy(row, *args):
     if row == "gato":
       raise MemoryError("RESOURCE_EXHAUSTED: out of memory\nmore lines")
-    return _Policy(flip=False)
+    return TokenPolicy([1.0, 3.0], [1.0, 3.0])
   monkeypatch.setattr(pd, "row_policy", row_policy)
   out = tmp_path / "dispatch.md"
   assert pd.main(["--rows=gato,rt1", "--latency_iters=1", f"--out={out}"]) == 1

@@ -161,15 +161,26 @@ def random_observation(policy: SequencePolicy, batch: int = 1) -> dict:
                                                           jax.numpy.float32)}
 
 
-def _near_tie_flips(got_info: dict, want_info: dict, rtol: float = 1e-3) -> str | None:
-  """None when the two steps' ``action_logits`` agree to ``rtol`` of their scale and every
-  token where their ``action_tokens`` differ is a near-tie of both logit rows; else why not."""
+def _logits(got_info: dict, want_info: dict) -> tuple[np.ndarray, np.ndarray] | str:
+  """Both steps' ``action_logits`` as float64 arrays of one shape, or why they cannot be
+  compared."""
   if "action_logits" not in got_info or "action_logits" not in want_info:
     return "no action_logits to compare"
   got_logits = np.asarray(got_info["action_logits"], np.float64)
   want_logits = np.asarray(want_info["action_logits"], np.float64)
   if got_logits.shape != want_logits.shape:
     return f"action_logits shapes differ ({got_logits.shape} vs {want_logits.shape})"
+  return got_logits, want_logits
+
+
+def _near_tie_flips(logits: tuple[np.ndarray, np.ndarray] | str, got_info: dict,
+                    want_info: dict, rtol: float = 1e-3) -> str | None:
+  """None when the two steps' ``logits`` (``_logits``) agree to ``rtol`` of their scale and
+  every token where their ``action_tokens`` differ is a near-tie of both logit rows; else why
+  not."""
+  if isinstance(logits, str):
+    return logits
+  got_logits, want_logits = logits
   tol = rtol * max(1.0, float(np.abs(want_logits).max()))
   worst = float(np.abs(got_logits - want_logits).max())
   if worst > tol:
@@ -178,10 +189,10 @@ def _near_tie_flips(got_info: dict, want_info: dict, rtol: float = 1e-3) -> str 
   want_tokens = np.asarray(want_info["action_tokens"])
   for index in map(tuple, np.argwhere(got_tokens != want_tokens).tolist()):
     a, b = int(got_tokens[index]), int(want_tokens[index])
-    for logits in (got_logits[index], want_logits[index]):
-      if abs(logits[a] - logits[b]) > tol:
+    for row in (got_logits[index], want_logits[index]):
+      if abs(row[a] - row[b]) > tol:
         return (f"token {index} differs ({a} vs {b}) and is not a near-tie "
-                f"(logit gap {abs(logits[a] - logits[b]):.3g} > {tol:.3g})")
+                f"(logit gap {abs(row[a] - row[b]):.3g} > {tol:.3g})")
   return None
 
 
@@ -228,20 +239,19 @@ def compare_policy_to_network(policy: SequencePolicy) -> DispatchComparison:
     scale = max(1.0, float(np.abs(want_key).max(initial=0.0)))
     if not np.allclose(got_key, want_key, rtol=1e-3, atol=1e-5 * scale):
       mismatched.append(f"{key!r} (policy {got_key.tolist()}, network {want_key.tolist()})")
+  logits = _logits(got_info, want_info)
   logit_diff = None
-  if "action_logits" in got_info and "action_logits" in want_info:
-    got_logits = np.asarray(got_info["action_logits"], np.float64)
-    want_logits = np.asarray(want_info["action_logits"], np.float64)
-    if got_logits.shape == want_logits.shape:
-      logit_diff = float(np.abs(got_logits - want_logits).max()
-                         / max(1.0, float(np.abs(want_logits).max())))
+  if not isinstance(logits, str):
+    got_logits, want_logits = logits
+    logit_diff = float(np.abs(got_logits - want_logits).max()
+                       / max(1.0, float(np.abs(want_logits).max())))
   flipped = 0
   if "action_tokens" in got_info and "action_tokens" in want_info:
     got_tokens = np.asarray(got_info["action_tokens"])
     want_tokens = np.asarray(want_info["action_tokens"])
     flipped = (int(np.sum(got_tokens != want_tokens)) if got_tokens.shape == want_tokens.shape
                else int(max(got_tokens.size, want_tokens.size)))
-  failure = _near_tie_flips(got_info, want_info) if mismatched else None
+  failure = _near_tie_flips(logits, got_info, want_info) if mismatched else None
   return DispatchComparison(tuple(mismatched), logit_diff, flipped, failure)
 
 
