@@ -41,10 +41,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                  help="render size HxW (default: the policy's, else 256x320); images are "
                  "resized to the policy's size when different")
   p.add_argument("--max-steps", type=int, default=None,
-                 help="cap on control steps per episode (default: each skill's limit)")
+                 help="check only: every episode runs to its task's step limit; a value "
+                 "below the longest planned limit is refused")
   p.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                  help="policy computation dtype (default: the checkpoint's)")
-  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--seed", type=int, default=0,
+                 help="episodes are the 'report' stream of this seed, disjoint from the "
+                 "training's model-selection episodes of any seed")
   p.add_argument("--long-horizon", type=int, default=0, metavar="N",
                  help="also run N episodes of every long-horizon chain per agent")
   p.add_argument("--videos", action="store_true", help="write one video per suite and skill")
@@ -77,6 +80,18 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
   return args
 
 
+def unseen_leaks_of(policy, plan) -> list[str]:
+  """The plan's paper-unseen instructions that the policy's training config (when it carries
+  one: ``config.data.held_out_instructions``) did not hold out; [] without a policy or data
+  config."""
+  from robotics_transformer.data import holdout
+  config = getattr(policy, "config", None)
+  if config is None or "data" not in config:
+    return []
+  held = config.data.get("held_out_instructions", ())
+  return holdout.unseen_leaks(held, [task.instruction for _, _, task in plan])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   args = parse_args(argv)
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -94,7 +109,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                  policy.image_shape)
   size = args.image_size or (policy.image_shape[:2] if policy else (256, 320))
   key = jax.random.key(args.seed)
-  plan = core.plan_episodes(args.suite, args.episodes, key)
+  plan = core.plan_episodes(args.suite, args.episodes, key, purpose="report")
+  leaks = unseen_leaks_of(policy, plan)
+  if leaks:
+    logging.warning("%s\nWARNING: %d unseen instruction(s) of this evaluation are not held "
+                    "out of the policy's training data (its config's "
+                    "data.held_out_instructions), e.g. %s: its unseen success is not a "
+                    "generalisation measurement.\n%s", "!" * 78, len(leaks), leaks[:3],
+                    "!" * 78)
   chains = long_horizon.saycan_chains() if args.long_horizon else []
   tasks = [t for _, _, t in plan] + long_horizon.chain_tasks(chains)
   start = time.time()
@@ -112,7 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
       agent = agents_lib.random_agent()
     start = time.time()
     results.append(core.evaluate_policy(agent, args.suite, args.episodes, key, env=env,
-                                        max_steps=args.max_steps, videos=args.videos))
+                                        max_steps=args.max_steps, videos=args.videos,
+                                        purpose="report"))
     logging.info("%s: %d episodes in %.0f s", agent.name, len(plan), time.time() - start)
     if chains:
       runner = long_horizon.ChainRunner(env, agent, chains, num_steps=None)
@@ -127,7 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "report.md"), "w") as f:
       f.write(text + "\n")
-    meta = {k: v for k, v in vars(args).items() if k != "agents"} | {"agents": args.agents}
+    meta = {k: v for k, v in vars(args).items() if k != "agents"} | {
+        "agents": args.agents, "unseen_not_held_out": leaks}
     report.write_json(os.path.join(args.out, "results.json"), results, meta)
     report.bar_chart(os.path.join(args.out, "success.png"), results,
                      title=f"suite={args.suite}, {args.episodes} episodes/level")

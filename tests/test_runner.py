@@ -5,20 +5,49 @@ import types
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from robotics_transformer.evaluation import agents
-from robotics_transformer.evaluation.runner import EpisodeRunner, episode_steps
+from robotics_transformer.evaluation.runner import (EpisodeRunner, episode_reset_keys,
+                                                    episode_steps)
+from robotics_transformer.sim.tasks import STEP_LIMITS, Skill, Task
+
+
+def _env():
+  tasks = [Task(Skill.PICK, "coke can"), Task(Skill.PLACE_INTO, "sponge", "white bowl"),
+           Task(Skill.OPEN_DRAWER, "top")]
+  return types.SimpleNamespace(tasks=tasks, table=types.SimpleNamespace(
+      step_limit=jnp.asarray([STEP_LIMITS[t.skill] for t in tasks])))
 
 
 def test_episode_steps():
-  env = types.SimpleNamespace(table=types.SimpleNamespace(step_limit=jnp.asarray([35, 60, 40])))
+  env = _env()
   assert episode_steps(env, [0, 2], None) == 40
   assert episode_steps(env, [1], None) == 60
-  assert episode_steps(env, [0, 1], 12) == 12
-  assert episode_steps(env, [0], 99) == 35
+  assert episode_steps(env, [0], 99) == 35       # a bound above the limits is only checked
+  assert episode_steps(env, [0, 2], 40) == 40
   with pytest.raises(ValueError, match="max_steps"):
     episode_steps(env, [0], 0)
+
+
+def test_a_cap_below_a_task_limit_is_refused():
+  # 12 < 35 (pick) and 59 < 60 (place into): refused, naming the longest task, never cut.
+  with pytest.raises(ValueError, match=r"max_steps=12 .* 40 \(open_drawer"):
+    episode_steps(_env(), [0, 2], 12)
+  with pytest.raises(ValueError, match=r"max_steps=59 .* 60 \(place_into"):
+    episode_steps(_env(), [0, 1, 2], 59)
+
+
+def test_episode_reset_keys_are_the_keys_the_batches_reset_with():
+  rng = jax.random.key(3)
+  keys = episode_reset_keys(rng, 5, 2)              # batches of 2: 2 + 2 + 1 episodes
+  assert keys.shape == (5, 2)
+  for b in range(3):
+    k_reset = jax.random.split(jax.random.fold_in(rng, b), 3)[0]
+    expected = np.asarray(jax.random.key_data(jax.random.split(k_reset, 2)))
+    np.testing.assert_array_equal(keys[2 * b:2 * b + 2], expected[:len(keys[2 * b:2 * b + 2])])
+  assert len({tuple(k) for k in keys.tolist()}) == 5
 
 
 def test_videos_need_recorded_images():

@@ -17,8 +17,12 @@ Fields:
   segment_episodes: episodes decoded together and whose windows are shuffled together.
   episode_start_padding: "zeros" (as the released policy's zero-initialised state) or
     "repeat_first"; padded frames have pad_mask False.
+  mask_last_step: loss mask 0 for the window ending on an episode's last step, as the
+    original agent. Off by default: that step holds the only "terminate" label.
   held_out_instructions: instructions never reaching a training batch (e.g.
-    holdout.PAPER_UNSEEN_INSTRUCTIONS); evaluation batches are not filtered.
+    holdout.PAPER_UNSEEN_INSTRUCTIONS); evaluation batches are not filtered. Empty by default
+    (real-robot data sets choose their own); training on this project's classroom demos
+    must hold out the paper's unseen list: :func:`with_classroom_holdout`.
   crop_augmentation: the original pad-then-crop per window (same offset for its frames). Off by
     default because the network already does it in training mode (its
     convert_dtype_and_crop_images); turn it on only when the network's own crop is off.
@@ -37,6 +41,7 @@ import ml_collections
 from ml_collections import config_dict
 
 from robotics_transformer.data import fractal_schema
+from robotics_transformer.data import holdout
 
 
 def dataset_config(dataset: str, *, adapter: str = "fractal", weight: float = 1.0,
@@ -86,6 +91,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.shuffle = True
   config.segment_episodes = 64
   config.episode_start_padding = "zeros"
+  config.mask_last_step = False
   config.held_out_instructions = ()
   config.crop_augmentation = False
   config.photometric = ml_collections.ConfigDict({
@@ -94,4 +100,14 @@ def get_config() -> ml_collections.ConfigDict:
   config.prefetch_batches = 2
   config.invalid_episodes = "raise"
   config.eval_num_batches = config_dict.placeholder(int)
+  return config
+
+
+def with_classroom_holdout(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """A copy of a pipeline config whose ``held_out_instructions`` also hold the paper's 53
+  unseen instructions (``holdout.PAPER_UNSEEN_INSTRUCTIONS``, the simulator's unseen suite):
+  the default whenever the data are this project's classroom demos, so the unseen suite
+  measures instructions no training batch contained."""
+  config = config.copy_and_resolve_references()
+  config.held_out_instructions = holdout.with_paper_unseen(config.held_out_instructions)
   return config

@@ -87,3 +87,32 @@ class InstructionHoldOut:
     """True when any of the episode's (per-step) instructions is held out."""
     return bool(self.instructions) and any(
         normalize_instruction(s) in self.instructions for s in set(episode_instructions))
+
+
+def with_paper_unseen(instructions: Iterable[str | bytes]) -> tuple[str, ...]:
+  """``instructions`` (normalised, order kept) plus every :data:`PAPER_UNSEEN_INSTRUCTIONS`
+  not among them: the hold-out of training on this project's classroom demos."""
+  out = list(dict.fromkeys(normalize_instruction(s) for s in instructions))
+  out += [s for s in PAPER_UNSEEN_INSTRUCTIONS if s not in set(out)]
+  return tuple(out)
+
+
+def unseen_leaks(held_out_instructions: Iterable[str | bytes],
+                 evaluated_instructions: Iterable[str | bytes]) -> list[str]:
+  """Sorted evaluated instructions that are paper-unseen but not held out of training: an
+  "unseen" score on them would measure instructions the policy may have trained on."""
+  held = InstructionHoldOut(held_out_instructions).instructions
+  unseen = frozenset(PAPER_UNSEEN_INSTRUCTIONS)
+  return sorted({normalize_instruction(s) for s in evaluated_instructions}
+                & unseen - held)
+
+
+def check_unseen_held_out(held_out_instructions: Iterable[str | bytes],
+                          evaluated_instructions: Iterable[str | bytes], what: str) -> None:
+  """Raises ValueError naming the :func:`unseen_leaks` of an evaluation (``what`` says which)."""
+  leaks = unseen_leaks(held_out_instructions, evaluated_instructions)
+  if leaks:
+    raise ValueError(
+        f"{what}: {len(leaks)} evaluated unseen instruction(s) are not held out of the "
+        f"training data (data.held_out_instructions), e.g. {leaks[:3]}; hold them out "
+        "(data.config.with_classroom_holdout) or evaluate on other instructions")

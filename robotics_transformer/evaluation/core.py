@@ -2,6 +2,12 @@
 level spread evenly over skills, success per skill / level / suite with 95% intervals, and
 failure-mode counts. :func:`evaluate_policy` is the entry point (also used by training's
 model selection).
+
+Selection and reporting never share episodes: every evaluation has a *purpose*
+(:data:`PURPOSES`: ``"selection"`` for training's model selection, ``"report"`` for the final
+numbers) and draws its task plan and reset keys from ``fold_in(key, PURPOSES[purpose])``, so
+the same seed gives two unrelated episode streams (a checkpoint picked on the selection
+episodes is not scored on them).
 """
 
 from __future__ import annotations
@@ -25,6 +31,16 @@ from robotics_transformer.sim.env import ClassroomEnv, EnvConfig
 from robotics_transformer.sim.tasks import Task, unique_instructions
 
 SuiteSpec = Mapping[str, Mapping[str, Sequence[Task]]]   # suite -> level -> tasks
+# Fold-in constants of the evaluation purposes (distinct, and unlike the small fold-ins the
+# plan and runner use below them).
+PURPOSES = {"report": 0x52455052, "selection": 0x53454C45}
+
+
+def purpose_key(key: jax.Array, purpose: str) -> jax.Array:
+  """The key an evaluation of ``purpose`` (a :data:`PURPOSES` name) draws everything from."""
+  if purpose not in PURPOSES:
+    raise ValueError(f"purpose must be one of {sorted(PURPOSES)}, got {purpose!r}")
+  return jax.random.fold_in(key, PURPOSES[purpose])
 
 
 def resolve_suites(names: str | Sequence[str]) -> dict[str, dict[str, list[Task]]]:
@@ -50,18 +66,24 @@ def balanced_tasks(tasks: Sequence[Task], episodes: int, rng: np.random.Generato
   return chosen
 
 
-def plan_episodes(suites: str | Sequence[str] | SuiteSpec, episodes: int, key: jax.Array
-                  ) -> list[tuple[str, str, Task]]:
+def plan_episodes(suites: str | Sequence[str] | SuiteSpec, episodes: int, key: jax.Array,
+                  purpose: str = "report") -> list[tuple[str, str, Task]]:
   """(suite, level, task) of every episode: ``episodes`` per level (:func:`balanced_tasks`),
-  drawn from ``key`` (the same key gives the same plan)."""
+  drawn from ``purpose_key(key, purpose)`` (the same key and purpose give the same plan)."""
   spec = resolve_suites(suites) if isinstance(suites, (str, list, tuple)) else {
       s: {lv: list(ts) for lv, ts in levels.items()} for s, levels in suites.items()}
   if episodes < 1:
     raise ValueError(f"episodes must be >= 1, got {episodes}")
+  key = purpose_key(key, purpose)
   seed = int(jax.random.randint(jax.random.fold_in(key, 1), (), 0, 2**31 - 1))
   draw = np.random.default_rng(seed)
   return [(suite, level, task) for suite, levels in spec.items() for level, tasks in
           levels.items() for task in balanced_tasks(tasks, episodes, draw)]
+
+
+def episode_key(key: jax.Array, purpose: str) -> jax.Array:
+  """The runner key (reset keys: ``runner.episode_reset_keys``) of an evaluation."""
+  return jax.random.fold_in(purpose_key(key, purpose), 2)
 
 
 def make_env(tasks: Sequence[Task], num_worlds: int, image_size: tuple[int, int],
@@ -138,7 +160,7 @@ def evaluate_policy(policy: SequencePolicy | agents_lib.Agent
                     image_size: tuple[int, int] | None = None, max_steps: int | None = None,
                     env: ClassroomEnv | None = None, encoder: InstructionEncoder | str = "usem3",
                     embedding_cache: str | None = None, videos: bool = False,
-                    progress: bool = True) -> EvaluationResults:
+                    progress: bool = True, purpose: str = "report") -> EvaluationResults:
   """Evaluates a policy (or any :class:`~agents.Agent`) on the paper's suites in simulation.
 
   Args:
@@ -152,12 +174,15 @@ def evaluate_policy(policy: SequencePolicy | agents_lib.Agent
     num_worlds: worlds simulated in parallel (ignored when ``env`` is given).
     image_size: render size (H, W); default: the policy's image size (else 256 x 320).
       Images are resized to the policy's size when the two differ.
-    max_steps: cap on control steps per episode (default: each task's step limit); capped
-      episodes are judged on their last state.
+    max_steps: None (each episode runs to its task's step limit), or a bound that must be at
+      least the longest step limit of the planned tasks: a smaller one raises ValueError
+      (:func:`~runner.episode_steps`), it never cuts episodes short.
     env: a prebuilt env whose task list holds every suite task (reused across calls).
     encoder, embedding_cache: instruction embeddings (ignored when ``env`` is given).
     videos: also return the frames of each (suite, skill)'s first episode.
     progress: tqdm bar over batches.
+    purpose: ``"report"`` (final numbers) or ``"selection"`` (model selection): the plan
+      and reset keys come from :func:`purpose_key`, so the two never share episodes.
 
   Returns:
     :class:`EvaluationResults` (``.suites[s]["rate"]``: skill-weighted success with its 95%
@@ -165,7 +190,7 @@ def evaluate_policy(policy: SequencePolicy | agents_lib.Agent
     :class:`~stats.Rate`; failure-mode counts; ``.to_dict()`` for JSON).
   """
   key = jax.random.key(rng) if isinstance(rng, int) else rng
-  plan = plan_episodes(suites, episodes, key)
+  plan = plan_episodes(suites, episodes, key, purpose)
   if env is None:
     if image_size is None:
       image_size = (policy.image_shape[:2] if isinstance(policy, SequencePolicy)
@@ -185,7 +210,7 @@ def evaluate_policy(policy: SequencePolicy | agents_lib.Agent
     for i, (suite, _, task) in enumerate(plan):
       wanted.setdefault((suite, task.skill.label), i)
   runner = EpisodeRunner(env, agent, steps, record_images=videos)
-  outcome, frames = runner.run(task_ids, jax.random.fold_in(key, 2), wanted.values(),
+  outcome, frames = runner.run(task_ids, episode_key(key, purpose), wanted.values(),
                                progress=f"{agent.name}: episodes" if progress else None)
   records = []
   for i, (suite, level, task) in enumerate(plan):

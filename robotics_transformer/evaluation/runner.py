@@ -24,13 +24,41 @@ from robotics_transformer.sim.env import ClassroomEnv
 
 
 def episode_steps(env: ClassroomEnv, task_ids: Sequence[int], max_steps: int | None) -> int:
-  """Scan length: the longest step limit among ``task_ids``, capped by ``max_steps``."""
-  limit = int(np.max(np.asarray(env.table.step_limit)[np.asarray(task_ids)]))
+  """Scan length: the longest step limit among ``task_ids``.
+
+  ``max_steps`` (None: not given) is only checked, never used to cut episodes: a cap below a
+  task's own step limit would judge that task's episodes before the task allows them to end
+  (and before they settle), so it raises instead.
+  """
+  limits = np.asarray(env.table.step_limit)[np.asarray(task_ids)]
+  limit = int(np.max(limits))
   if max_steps is not None:
     if max_steps < 1:
-      raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    limit = min(limit, max_steps)
+      raise ValueError(f"max_steps must be >= 1 (or None: the tasks' step limits), got "
+                       f"{max_steps}")
+    if max_steps < limit:
+      longest = env.tasks[int(np.asarray(task_ids)[np.argmax(limits)])]
+      raise ValueError(
+          f"max_steps={max_steps} is below the longest step limit of the planned tasks, "
+          f"{limit} ({longest.skill.label}: {longest.instruction!r}); an evaluation never "
+          f"cuts an episode short of its task's limit: pass max_steps=None (or >= {limit})")
   return limit
+
+
+def batch_keys(rng: jax.Array, num_worlds: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """(per-world reset keys [N], agent-init key, rollout key) of one batch's key."""
+  k_reset, k_init, k_roll = jax.random.split(rng, 3)
+  return jax.random.split(k_reset, num_worlds), k_init, k_roll
+
+
+def episode_reset_keys(rng: jax.Array, num_episodes: int, num_worlds: int) -> np.ndarray:
+  """uint32 [num_episodes, 2] key data of the reset key each episode of
+  :meth:`EpisodeRunner.run` gets (batch b: ``fold_in(rng, b)``, world w of it)."""
+  rows = []
+  for b, start in enumerate(range(0, num_episodes, num_worlds)):
+    keys = batch_keys(jax.random.fold_in(rng, b), num_worlds)[0]
+    rows.append(np.asarray(jax.random.key_data(keys))[:num_episodes - start])
+  return np.concatenate(rows) if rows else np.zeros((0, 2), np.uint32)
 
 
 class EpisodeRunner:
@@ -51,8 +79,8 @@ class EpisodeRunner:
 
   def _run_batch(self, params: Any, rng: jax.Array, task_ids: jax.Array):
     env, agent = self.env, self.agent
-    k_reset, k_init, k_roll = jax.random.split(rng, 3)
-    initial = env.reset(k_reset, task_ids)
+    reset_keys, k_init, k_roll = batch_keys(rng, env.num_worlds)
+    initial = env.reset(reset_keys, task_ids)
     agent_state = agent.init(params, initial, k_init)
 
     def act(state, env_state, key):
@@ -72,7 +100,8 @@ class EpisodeRunner:
 
     Args:
       task_ids: the episodes' tasks.
-      rng: a JAX key; batch b uses ``fold_in(rng, b)`` (results depend on ``num_worlds``).
+      rng: a JAX key; batch b uses ``fold_in(rng, b)`` (results depend on ``num_worlds``;
+        :func:`episode_reset_keys` lists every episode's reset key).
       video_episodes: episode indices whose frames to return (needs ``record_images``).
       progress: tqdm description (None: no bar).
 

@@ -12,10 +12,13 @@ inside ``jax.jit`` and ``jax.lax.scan``::
 
 One control step (3 Hz) applies the action to the actuator targets (see
 :mod:`robotics_transformer.sim.robot`), runs ``substeps`` physics steps and renders the head
-camera once. An episode ends on a terminate action (the world then stays frozen and its
-success is judged on that state) or when the task's step limit is reached (judged after the
-last action). Finished worlds stay frozen until the next reset; ``step`` keeps running them so
-a fixed-length scan works.
+camera once. An episode ends on a terminate action or when the task's step limit is reached
+(after the last action). Either way the world then *settles*: it runs
+``EnvConfig.settle_periods`` more control periods with its last controls held (a terminate
+action moves nothing), so an object let go of lands and an object still gripped stays
+gripped; its success is judged on the settled state
+(:func:`robotics_transformer.sim.success.judge`). Finished worlds stay frozen until the next
+reset; ``step`` keeps running them so a fixed-length scan works.
 
 Bad actions raise (unknown / missing key, wrong shape or dtype, NaN when called eagerly);
 inside a trace a world whose action is not finite ends at once as a failure with
@@ -41,7 +44,7 @@ from robotics_transformer.sim import robot as robot_lib
 from robotics_transformer.sim import scene as scene_lib
 from robotics_transformer.sim.backgrounds import build_background_tables
 from robotics_transformer.sim.embeddings import EmbeddingCache, InstructionEncoder
-from robotics_transformer.sim.privileged import Privileged, privileged_view
+from robotics_transformer.sim.privileged import Privileged, geom_tables, privileged_view
 from robotics_transformer.sim.randomize import EpisodeSetup, SceneSampler
 from robotics_transformer.sim.render import HeadCamera, background_axes
 from robotics_transformer.sim.success import skill_success
@@ -60,6 +63,9 @@ class EnvConfig:
     use_shadows: ray-traced shadows in the renders.
     contacts_per_world: MuJoCo Warp contact buffer per world (``naconmax / N``).
     constraints_per_world: MuJoCo Warp constraint rows per world (``njmax``).
+    settle_periods: control periods simulated, controls held, after an episode ends and
+      before it is judged (0.67 s at 3 Hz: a released object dropped from ~1 cm lands in
+      ~0.05 s and stops bouncing well within it).
   """
   height: int = 256
   width: int = 320
@@ -67,6 +73,7 @@ class EnvConfig:
   use_shadows: bool = False
   contacts_per_world: int = 128
   constraints_per_world: int = 400
+  settle_periods: int = 2
 
   @property
   def substeps(self) -> int:
@@ -145,7 +152,10 @@ class ClassroomEnv:
     self.config = config
     self.instructions = unique_instructions(self.tasks)
     self.table = task_table(self.tasks)
+    if config.settle_periods < 0:
+      raise ValueError(f"config.settle_periods must be >= 0, got {config.settle_periods}")
     self.mj_model, self.index = scene_lib.build_model()
+    self.geoms = geom_tables(self.mj_model)
     # Keep MuJoCo Warp's warnings for buffer overflows (contacts, constraints), which lose
     # physics; drop the per-step notices that the solver used all its iterations.
     quiet = OverflowType.ALL & ~OverflowType.ITERATIONS & ~OverflowType.LS_ITERATIONS
@@ -190,7 +200,7 @@ class ClassroomEnv:
 
   def privileged(self, state: EnvState) -> Privileged:
     """The worlds' object, drawer and robot poses (for experts and analysis)."""
-    return privileged_view(state.data, self.index)
+    return privileged_view(state.data, self.index, self.geoms)
 
   @property
   def substeps(self) -> int:
@@ -201,6 +211,18 @@ class ClassroomEnv:
     def substep(d, _):
       return jax.vmap(mjx.step, in_axes=(None, 0))(self.model, d), None
     return jax.lax.scan(substep, data, None, length=self.substeps)[0]
+
+  def settle(self, data: mjx.Data, worlds: jnp.ndarray) -> mjx.Data:
+    """``settle_periods`` control periods of the ``worlds`` ([N] bool), controls held; the
+    other worlds are left as they are. Runs only when some world settles (``lax.cond``), so
+    steps where no episode ends cost nothing extra."""
+    def run(d):
+      settled = jax.lax.scan(lambda x, _: (self.simulate(x), None), d, None,
+                             length=self.config.settle_periods)[0]
+      return select_worlds(worlds, settled, d)
+    if self.config.settle_periods == 0:
+      return data
+    return jax.lax.cond(jnp.any(worlds), run, lambda d: d, data)
 
   def render(self, data: mjx.Data, background: jnp.ndarray) -> tuple[jnp.ndarray, mjx.Data]:
     """Head-camera images uint8 [N, H, W, 3] of ``data`` with per-world ``background``
@@ -261,12 +283,14 @@ class ClassroomEnv:
 
     t = self.table
     task = state.task_id
-    success_now = skill_success(privileged_view(data, self.index), t.skill[task],
-                                t.object[task], t.target_object[task], t.drawer[task],
-                                state.setup.initial_pos)
     step = state.step + moving.astype(jnp.int32)
     timeout = step >= t.step_limit[task]
     ends = active & (terminate | timeout | ~finite)
+    # Judge on the settled world (module docstring); invalid actions fail without it.
+    data = self.settle(data, ends & finite)
+    success_now = skill_success(privileged_view(data, self.index, self.geoms), t.skill[task],
+                                t.object[task], t.target_object[task], t.drawer[task],
+                                state.setup.initial_pos)
     image, data = self.render(data, state.setup.background)
     return state.replace(
         data=data, image=image, targets=targets, closedness=closedness, step=step,

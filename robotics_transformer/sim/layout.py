@@ -49,6 +49,12 @@ KNOCKED_MIN_TILT_DEG = 60.0    # knock over: long axis at least this far from ve
 DRAWER_OPEN_MIN = 0.15         # open drawer: pulled out at least this far
 DRAWER_CLOSED_MAX = 0.04       # close drawer: pushed in to at most this
 RESTING_MAX_HEIGHT = 0.03      # "placed": centre at most this above its resting height
+# "Released and at rest" (place-like skills), judged after the env's settle periods:
+SETTLED_MAX_SPEED = 0.05       # m/s: the object's centre moves slower than this
+# "Held" (pick): both finger pads touch the object and their actuator targets sit at least
+# this far inside where the pads are (the object between them blocks the fingers).
+HOLD_MIN_SQUEEZE = 0.002
+TARGET_MAX_DRIFT = 0.03        # move near / place into a bowl: the target moved at most this
 
 # Robot.
 BASE_NOMINAL_XY = (-0.12, 0.0)

@@ -6,6 +6,10 @@ the evaluation package (``evaluation.core.evaluate_policy`` with a
 ``sequence_agent.sequence_policy.SequencePolicy``): a fixed task set (``sim_eval.suite``,
 ``sim_eval.episodes`` episodes drawn once from ``sim_eval.seed``) in one simulator built at the
 model's image size, so every evaluation of a run sees the same episodes. Tests pass a fake.
+
+The episodes are the *selection* stream (``evaluation.core.PURPOSES``): ``python -m
+robotics_transformer.evaluate --seed=S`` with the same seed reports on other episodes, so a
+"best" checkpoint is never scored on the episodes it was selected on.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from typing import Any
 
 import ml_collections
 
+from robotics_transformer.data import holdout
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +45,8 @@ class SimEvalResult:
       return float("nan")
     return sum(self.success[s] * self.episodes[s] for s in self.success) / total
 
+
+SELECTION = "selection"   # the evaluation purpose of model selection (evaluation.core)
 
 # (policy variables {"params", "batch_stats"}, training step) -> result.
 SimEvaluator = Callable[[Mapping[str, Any], int], SimEvalResult]
@@ -87,7 +94,12 @@ def make_sim_evaluator(config: ml_collections.ConfigDict, out_dir: str) -> SimEv
   sim = config.sim_eval
   key = jax.random.key(sim.seed)
   image_size = (int(config.model.image_height), int(config.model.image_width))
-  plan = core.plan_episodes(sim.suite, sim.episodes, key)
+  plan = core.plan_episodes(sim.suite, sim.episodes, key, purpose=SELECTION)
+  # Selecting on "unseen" instructions the training batches may contain would select for
+  # memorisation: refuse unless the pipeline holds them out.
+  holdout.check_unseen_held_out(config.data.held_out_instructions,
+                                [task.instruction for _, _, task in plan],
+                                f"sim_eval.suite={sim.suite!r}")
   env = core.make_env([task for _, _, task in plan], sim.num_worlds, image_size,
                       sim.encoder, os.path.expanduser(sim.embedding_cache) or None)
 
@@ -95,7 +107,7 @@ def make_sim_evaluator(config: ml_collections.ConfigDict, out_dir: str) -> SimEv
     policy = SequencePolicy(config, variables)
     results = core.evaluate_policy(policy, sim.suite, sim.episodes, key, env=env,
                                    max_steps=sim.max_steps or None, videos=sim.video,
-                                   progress=False)
+                                   progress=False, purpose=SELECTION)
     counts = per_skill_counts(results.suites)
     video = None
     if sim.video and results.videos:
