@@ -6,7 +6,7 @@
     python benchmarks/train_throughput.py --row=gato --remat_layers=off,on --batch_sizes=32 \\
         --dtypes=float32 --image=256x320   # the Gato-like row of the paper table
 
-For each (dtype, batch size) it jits ``SequenceAgent.train_step`` (Adam 1e-4, the training
+For each (dtype, batch size) it jits ``SequenceAgent.train_step`` (the training config's Adam
 default) on synthetic device-resident batches of 6-frame windows at ``--image`` (default
 300 x 300, the EfficientNet's own resolution, so no resize), times ``--steps`` steps after
 ``--warmup``, and reports:
@@ -24,7 +24,9 @@ default) on synthetic device-resident batches of 6-frame windows at ``--image`` 
 ``--row`` takes the model of a paper-table row (``configs.ablations``, e.g. ``gato``, ``bcz``)
 on the ``--config`` base; ``--remat_layers=off,on`` runs each configuration without and with
 recomputation of the transformer blocks in the backward pass (``Transformer.remat_layers``;
-default: as the config has it).
+default: as the config has it). ``--depthwise=grouped,shifted`` runs each configuration with
+each formulation of the EfficientNet's depthwise convolutions
+(``film_efficientnet.depthwise_conv``; default ``auto``: shifted on CPU, grouped elsewhere).
 
 Out-of-memory configurations are reported as OOM. Configurations are run small batches first,
 alternating dtypes, until ``--budget_s`` is spent; the rest are reported as skipped.
@@ -72,6 +74,7 @@ class Row:
   batch: int
   batches: str = "synthetic"
   remat: str = "config"
+  depthwise: str = "auto"
   status: str = "ok"
   step_ms: float = float("nan")
   windows_per_s: float = float("nan")
@@ -151,9 +154,10 @@ class TrainSetup:
 
 
 def build_setup(config_name: str, image: tuple[int, int], dtype: str, row: str = "",
-                remat_layers: bool | None = None) -> TrainSetup:
+                remat_layers: bool | None = None, depthwise: str = "auto") -> TrainSetup:
   """The ``config_name`` model (``row``'s edit of it when given) at ``image`` and ``dtype``;
-  ``remat_layers`` overrides the config's (None keeps it)."""
+  ``remat_layers`` overrides the config's (None keeps it); ``depthwise`` is the EfficientNet's
+  depthwise formulation."""
   m = (ablations.get_config(row, config_name) if row else configs.get_config(config_name)).model
   m.dtype = dtype
   if remat_layers is not None:
@@ -161,8 +165,10 @@ def build_setup(config_name: str, image: tuple[int, int], dtype: str, row: str =
       raise ValueError(f"--remat_layers: the {row or config_name} model has no transformer")
     m.remat_layers = remat_layers
   m.image_height, m.image_width = image
+  if depthwise != "auto":
+    m.depthwise_implementation = depthwise
   network = models.build_network(m)
-  tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 1000, None)
+  tx, schedule = train_state_lib.make_optimizer(optimizer_config(), 100_000, None)
   agent = agent_lib.SequenceAgent(network, tx, schedule)
   state = jax.jit(lambda r: agent.init_state(models.init_variables(network, m, r), r))(
       jax.random.PRNGKey(0))
@@ -214,7 +220,8 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   """The synthetic row of one batch size, and its compiled train step (None if OOM)."""
   m, network, agent, state = setup.model, setup.network, setup.agent, setup.state
   dtype = m.dtype
-  row = Row(dtype, batch, remat=remat_label(m))
+  row = Row(dtype, batch, remat=remat_label(m),
+            depthwise=m.get("depthwise_implementation", "auto"))
   device = jax.devices()[0]
   try:
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
@@ -250,11 +257,12 @@ def fmt(x: float, spec: str) -> str:
 
 
 def table(rows: list[Row]) -> str:
-  header = ("| dtype | batch | batches | remat | status | step ms | windows/s | TFLOP/step "
-            "| peak TFLOP/s | MFU | program GiB | device peak GiB |")
-  lines = [header, "|" + " --- |" * 12]
+  header = ("| dtype | batch | batches | remat | depthwise | status | step ms | windows/s "
+            "| TFLOP/step | peak TFLOP/s | MFU | program GiB | device peak GiB |")
+  lines = [header, "|" + " --- |" * 13]
   for r in rows:
-    lines.append(f"| {r.dtype} | {r.batch} | {r.batches} | {r.remat} | {r.status} | "
+    lines.append(f"| {r.dtype} | {r.batch} | {r.batches} | {r.remat} | {r.depthwise} | "
+                 f"{r.status} | "
                  f"{fmt(r.step_ms, '.1f')} | {fmt(r.windows_per_s, '.1f')} | "
                  f"{fmt(r.tflop_per_step, '.4g')} | "
                  f"{fmt(r.peak_tflops, '.1f')} | {fmt(100 * r.mfu, '.1f')}"
@@ -273,6 +281,9 @@ def main() -> None:
   parser.add_argument("--remat_layers", default="config",
                       help="comma list of off/on: runs each configuration per value "
                       "('config': the config's setting)")
+  parser.add_argument("--depthwise", default="auto",
+                      help="comma list of auto/grouped/shifted: the EfficientNet's depthwise "
+                      "convolution formulation, one run per value")
   parser.add_argument("--batch_sizes", default="32,64,128,256")
   parser.add_argument("--dtypes", default="bfloat16,float32")
   parser.add_argument("--image", default="300x300", help="input image HxW")
@@ -294,6 +305,10 @@ def main() -> None:
   if any(r not in remat_values for r in remats):
     parser.error(f"--remat_layers: expected a comma list of off/on (or 'config'), got "
                  f"{args.remat_layers!r}")
+  depthwise_values = args.depthwise.split(",")
+  if any(d not in ("auto", "grouped", "shifted") for d in depthwise_values):
+    parser.error(f"--depthwise: expected a comma list of auto/grouped/shifted, got "
+                 f"{args.depthwise!r}")
   device = jax.devices()[0]
   title = (f"train_throughput: {datetime.date.today()}, {device.device_kind} "
            f"({jax.device_count()} x {device.platform}), config {args.config}"
@@ -306,17 +321,19 @@ def main() -> None:
   rows, setups = [], {}
   for batch in batches:
     for dtype in dtypes:
-      for remat in remats:
+      for remat, depthwise in [(r, d) for r in remats for d in depthwise_values]:
         if time.perf_counter() - start > args.budget_s:
-          rows.append(Row(dtype, batch, remat=remat, status="skipped (budget)"))
+          rows.append(Row(dtype, batch, remat=remat, depthwise=depthwise,
+                          status="skipped (budget)"))
           continue
-        if (dtype, remat) not in setups:  # the train state does not depend on the batch size
+        key = (dtype, remat, depthwise)
+        if key not in setups:  # the train state does not depend on the batch size
           try:
-            setups[dtype, remat] = build_setup(args.config, image, dtype, args.row,
-                                               remat_values[remat])
+            setups[key] = build_setup(args.config, image, dtype, args.row,
+                                      remat_values[remat], depthwise)
           except ValueError as e:
             parser.error(str(e))
-        setup = setups[dtype, remat]
+        setup = setups[key]
         row, compiled_step = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
         rows.append(row)
         print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)

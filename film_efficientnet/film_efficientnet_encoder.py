@@ -21,6 +21,8 @@ Behaviour mirrored from the original (see ``shared/reference/rt1_architecture.md
 * BatchNorm with Keras' epsilon 1e-3 and momentum 0.99; swish activations; Keras initialisers
   (variance scaling 2.0, fan-out, truncated normal for convs).
 * FiLM (``FilmConditioning``) after every block, after the residual add.
+* The depthwise convolution is :class:`~robotics_transformer.film_efficientnet.depthwise_conv.
+  DepthwiseConv` (same parameters as ``nn.Conv``; a faster formulation on the CPU backend).
 
 Flax module names follow the Keras layer names (``stem_conv``, ``block2a/dwconv``, ...), which
 the Keras and TF-checkpoint converters rely on; ``block_layout`` lists the blocks in the order
@@ -37,6 +39,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from robotics_transformer.film_efficientnet.depthwise_conv import DepthwiseConv
 from robotics_transformer.film_efficientnet.film_conditioning_layer import FilmConditioning
 
 IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
@@ -159,8 +162,8 @@ def depthwise_kernel_init():
   return nn.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")
 
 
-def _batch_norm(name: str, train: bool, dtype) -> nn.BatchNorm:
-  return nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPSILON,
+def _batch_norm(name: str, train: bool, dtype, momentum: float = BN_MOMENTUM) -> nn.BatchNorm:
+  return nn.BatchNorm(use_running_average=not train, momentum=momentum, epsilon=BN_EPSILON,
                       dtype=dtype, name=name)
 
 
@@ -174,6 +177,8 @@ class MBConvBlock(nn.Module):
 
   spec: BlockSpec
   padding: str = "keras"
+  batch_norm_momentum: float = BN_MOMENTUM
+  depthwise_implementation: str = "auto"
   dtype: Any = None
 
   @nn.compact
@@ -184,16 +189,16 @@ class MBConvBlock(nn.Module):
     if s.expand_ratio != 1:
       x = nn.Conv(filters, (1, 1), padding="SAME", use_bias=False, kernel_init=conv_kernel_init(),
                   dtype=self.dtype, name="expand_conv")(x)
-      x = nn.swish(_batch_norm("expand_bn", train, self.dtype)(x))
+      x = nn.swish(_batch_norm("expand_bn", train, self.dtype, self.batch_norm_momentum)(x))
     if s.strides == 2 and self.padding == "keras":
       x = _pad_stride2(x, s.kernel_size)
       padding = "VALID"
     else:
       padding = "SAME"
-    x = nn.Conv(filters, (s.kernel_size, s.kernel_size), strides=(s.strides, s.strides),
-                padding=padding, feature_group_count=filters, use_bias=False,
-                kernel_init=depthwise_kernel_init(), dtype=self.dtype, name="dwconv")(x)
-    x = nn.swish(_batch_norm("bn", train, self.dtype)(x))
+    x = DepthwiseConv(s.kernel_size, s.strides, padding, kernel_init=depthwise_kernel_init(),
+                      implementation=self.depthwise_implementation, dtype=self.dtype,
+                      name="dwconv")(x)
+    x = nn.swish(_batch_norm("bn", train, self.dtype, self.batch_norm_momentum)(x))
     if 0 < s.se_ratio <= 1:
       se = jnp.mean(x, axis=(1, 2), keepdims=True)
       se = nn.Conv(s.se_filters, (1, 1), kernel_init=conv_kernel_init(), dtype=self.dtype,
@@ -204,7 +209,7 @@ class MBConvBlock(nn.Module):
       x = x * nn.sigmoid(se)
     x = nn.Conv(s.filters_out, (1, 1), padding="SAME", use_bias=False,
                 kernel_init=conv_kernel_init(), dtype=self.dtype, name="project_conv")(x)
-    x = _batch_norm("project_bn", train, self.dtype)(x)
+    x = _batch_norm("project_bn", train, self.dtype, self.batch_norm_momentum)(x)
     if s.has_residual:
       if s.drop_rate > 0:
         # Per-sample drop-connect: Keras Dropout with noise_shape (None, 1, 1, 1).
@@ -226,6 +231,8 @@ class EfficientNet(nn.Module):
     include_film: FiLM after every block (RT-1's ``include_film=True``).
     drop_connect_rate: maximum drop-connect rate (Keras default 0.2).
     padding: stride-2 padding, "keras" (the original) or "same" (RT-1-X); see the module doc.
+    batch_norm_momentum: decay of the BatchNorm moving statistics (Keras' 0.99 by default).
+    depthwise_implementation: ``DepthwiseConv``'s formulation ("auto", "grouped", "shifted").
     dtype: computation dtype; parameters stay float32.
   """
 
@@ -234,6 +241,8 @@ class EfficientNet(nn.Module):
   include_film: bool = True
   drop_connect_rate: float = 0.2
   padding: str = "keras"
+  batch_norm_momentum: float = BN_MOMENTUM
+  depthwise_implementation: str = "auto"
   dtype: Any = None
 
   @nn.compact
@@ -259,17 +268,19 @@ class EfficientNet(nn.Module):
                 padding="VALID" if self.padding == "keras" else "SAME", use_bias=False,
                 kernel_init=conv_kernel_init(),
                 dtype=self.dtype, name="stem_conv")(x)
-    x = nn.swish(_batch_norm("stem_bn", train, self.dtype)(x))
+    x = nn.swish(_batch_norm("stem_bn", train, self.dtype, self.batch_norm_momentum)(x))
     for spec in block_layout(self.width_coefficient, self.depth_coefficient,
                              self.drop_connect_rate):
-      x = MBConvBlock(spec, self.padding, dtype=self.dtype, name=spec.name)(x, train=train)
+      x = MBConvBlock(spec, self.padding, self.batch_norm_momentum,
+                      self.depthwise_implementation, dtype=self.dtype,
+                      name=spec.name)(x, train=train)
       if self.include_film:
         x = FilmConditioning(spec.filters_out, dtype=self.dtype,
                              name=f"{spec.name}_film")(x, context)
     x = nn.Conv(round_filters(1280, self.width_coefficient), (1, 1), padding="SAME",
                 use_bias=False, kernel_init=conv_kernel_init(), dtype=self.dtype,
                 name="top_conv")(x)
-    return nn.swish(_batch_norm("top_bn", train, self.dtype)(x))
+    return nn.swish(_batch_norm("top_bn", train, self.dtype, self.batch_norm_momentum)(x))
 
 
 def efficientnet(variant: str = "b3", **kwargs) -> EfficientNet:

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from robotics_transformer.film_efficientnet.film_conditioning_layer import FilmConditioning
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
-    VARIANTS, EfficientNet)
+    BN_MOMENTUM, VARIANTS, EfficientNet)
 
 
 def resize_bilinear(images: jax.Array, height: int, width: int) -> jax.Array:
@@ -39,6 +39,8 @@ class EfficientNetEncoder(nn.Module):
     pooling: global average pooling of the output.
     output_channels: channels of ``conv1x1`` (512 in RT-1).
     padding: the EfficientNet's stride-2 padding, "keras" (RT-1) or "same" (RT-1-X).
+    batch_norm_momentum: the EfficientNet's BatchNorm decay (Keras' 0.99 by default).
+    depthwise_implementation: the EfficientNet's depthwise formulation (compute only).
     weights: optional path of a converted ImageNet checkpoint (see
       ``convert_keras``); used by ``init`` when this module is the top-level module, and by
       ``load_pretrained_efficientnet`` for a network that contains it.
@@ -52,6 +54,8 @@ class EfficientNetEncoder(nn.Module):
   output_channels: int = 512
   drop_connect_rate: float = 0.2
   padding: str = "keras"
+  batch_norm_momentum: float = BN_MOMENTUM
+  depthwise_implementation: str = "auto"
   weights: str | None = None
   dtype: Any = None
 
@@ -73,6 +77,8 @@ class EfficientNetEncoder(nn.Module):
     x = resize_bilinear(images.astype(jnp.float32), size, size) * 255.0
     net = EfficientNet(v.width_coefficient, v.depth_coefficient, include_film=self.early_film,
                        drop_connect_rate=self.drop_connect_rate, padding=self.padding,
+                       batch_norm_momentum=self.batch_norm_momentum,
+                       depthwise_implementation=self.depthwise_implementation,
                        dtype=self.dtype, name="net")
     features = net(x, context if self.early_film else None, train=train)
     if context is not None:

@@ -32,7 +32,8 @@ import optax
 
 from robotics_transformer import specs as specs_lib
 from robotics_transformer.film_efficientnet import preprocessors
-from robotics_transformer.film_efficientnet.film_efficientnet_encoder import VARIANTS
+from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
+    BN_MOMENTUM, VARIANTS)
 from robotics_transformer.tokenizers.action_tokenizer import RT1ActionTokenizer
 from robotics_transformer.tokenizers.image_tokenizer import RT1ImageTokenizer
 from robotics_transformer.transformer import Transformer
@@ -104,6 +105,12 @@ class TransformerNetwork(nn.Module):
     image_tokens_attend_actions: False for RT-1-X's attention mask (``make_attention_mask``).
     world_vector_bound: when set, ``world_vector`` is tokenized in [-bound, bound] (RT-1-X: 2)
       instead of the spec's bounds.
+    float_decoding: how float action tokens decode (``RT1ActionTokenizer``): the original's
+      "bin_lower_edge" or the drift-free "bin_centre".
+    batch_norm_momentum: the EfficientNet's BatchNorm decay (the original's 0.99 by default;
+      training configs use less so short runs evaluate with statistics that fit the weights).
+    depthwise_implementation: the EfficientNet's depthwise convolution formulation ("auto",
+      "grouped", "shifted"; ``film_efficientnet.depthwise_conv``; compute only).
     dtype: computation dtype (None: float32); parameters stay float32.
   """
 
@@ -129,6 +136,9 @@ class TransformerNetwork(nn.Module):
   image_padding: str = "keras"
   image_tokens_attend_actions: bool = True
   world_vector_bound: float | None = None
+  float_decoding: str = "bin_lower_edge"
+  batch_norm_momentum: float = BN_MOMENTUM
+  depthwise_implementation: str = "auto"
   dtype: Any = None
 
   # ---- static structure (usable on an unbound module) ----
@@ -142,7 +152,7 @@ class TransformerNetwork(nn.Module):
       b = float(self.world_vector_bound)
       spec = dict(spec, world_vector=specs_lib.BoundedArraySpec(
           (3,), np.float32, "world_vector", -b, b))
-    return RT1ActionTokenizer(spec, self.vocab_size, order)
+    return RT1ActionTokenizer(spec, self.vocab_size, order, self.float_decoding)
 
   @property
   def tokens_per_action(self) -> int:
@@ -184,7 +194,8 @@ class TransformerNetwork(nn.Module):
         use_token_learner=self.use_token_learner, num_tokens=self.num_image_tokens,
         model_variant=self.image_model_variant, resolution=self.image_resolution,
         drop_connect_rate=self.drop_connect_rate, padding=self.image_padding,
-        dtype=self.dtype)
+        batch_norm_momentum=self.batch_norm_momentum,
+        depthwise_implementation=self.depthwise_implementation, dtype=self.dtype)
     self.action_token_emb = nn.Dense(self.token_embedding_size, dtype=self.dtype)
     self.transformer = Transformer(
         num_layers=self.num_layers, layer_size=self.layer_size, num_heads=self.num_heads,

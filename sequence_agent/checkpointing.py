@@ -47,7 +47,7 @@ ITEMS = ("policy", "train", "data", "config")
 # and meaning); the data pipeline checks its own fingerprint on restore.
 COMPATIBILITY_FIELDS = ("model", "train.optimizer", "train.accumulation_steps")
 # Leaves of those that change only how the step is computed, not the state: free to differ.
-COMPUTE_ONLY_FIELDS = ("model.remat_layers",)
+COMPUTE_ONLY_FIELDS = ("model.remat_layers", "model.depthwise_implementation")
 
 
 class ConfigMismatchError(ValueError):

@@ -10,6 +10,13 @@ frames before the episode start and windows ending on the episode's final step c
     loss = mean_{b, t}(action_loss[b, t] * pad_mask[b, t] * loss_mask[b])
 
 (the mean divides by B * T, masked entries included, as the original's ``reduce_mean``).
+That is ``loss_normalization="original"``. Its scale, CE / (B * T * tokens_per_step), shrinks
+with the batch: at B = 32, T = 6 over a quarter of the gradient entries fall below Adam's
+epsilon and large batches train slower. ``"per_target"`` (this project's default) optimises
+the mean over the weighted targets instead, independent of B and T: for token models (outputs
+with ``action_logits``) the cross-entropy per (b, t, token) target,
+``sum(ce * w) / sum(w)``; for continuous heads the per-frame loss, ``sum(action_loss * w) /
+sum(w)`` (``w`` the weights above; a batch whose weights are all 0 has loss 0).
 
 Gradient step. Gradient entries that are NaN or Inf are replaced by 0 before the optimiser
 (the original's ``_apply_gradients``); their number is the ``nonfinite_grads`` metric. With
@@ -48,9 +55,37 @@ def loss_weights(pad_mask: jax.Array, loss_mask: jax.Array) -> jax.Array:
   return pad_mask.astype(jnp.float32) * loss_mask.astype(jnp.float32)[:, None]
 
 
+LOSS_NORMALIZATIONS = ("original", "per_target")
+
+
 def agent_loss(action_loss: jax.Array, pad_mask: jax.Array, loss_mask: jax.Array) -> jax.Array:
-  """The optimised scalar: ``mean(action_loss * weights)`` over [B, T] (module docstring)."""
+  """The original's scalar: ``mean(action_loss * weights)`` over [B, T] (module docstring)."""
   return jnp.mean(action_loss.astype(jnp.float32) * loss_weights(pad_mask, loss_mask))
+
+
+def per_target_loss(outputs: Mapping[str, jax.Array], weights: jax.Array) -> jax.Array:
+  """Mean loss over the weighted targets (module docstring, ``"per_target"``).
+
+  Args:
+    outputs: the network's training outputs; ``action_logits`` [B, T, A, V] with
+      ``action_labels`` [B, T, A] (token models), else ``action_loss`` [B, T].
+    weights: float32 [B, T] (:func:`loss_weights`).
+  """
+  if "action_logits" in outputs:
+    ce = optax.softmax_cross_entropy_with_integer_labels(
+        outputs["action_logits"].astype(jnp.float32), outputs["action_labels"])
+    w = jnp.broadcast_to(weights[:, :, None], ce.shape)
+    return jnp.sum(ce * w) / jnp.maximum(jnp.sum(w), 1.0)
+  loss = outputs["action_loss"].astype(jnp.float32)
+  return jnp.sum(loss * weights) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def optimised_loss(outputs: Mapping[str, jax.Array], pad_mask: jax.Array,
+                   loss_mask: jax.Array, normalization: str) -> jax.Array:
+  """The scalar the agent minimises under ``normalization`` (``LOSS_NORMALIZATIONS``)."""
+  if normalization == "original":
+    return agent_loss(outputs["action_loss"], pad_mask, loss_mask)
+  return per_target_loss(outputs, loss_weights(pad_mask, loss_mask))
 
 
 def zero_nonfinite(grads: Any) -> tuple[Any, jax.Array]:
@@ -128,13 +163,18 @@ class SequenceAgent:
     accumulation_steps: micro-batches per step (module docstring).
     freeze_efficientnet: keep the EfficientNet's BatchNorm statistics fixed too (its weights
       are frozen by ``tx``).
+    loss_normalization: "original" or "per_target" (module docstring).
   """
 
   def __init__(self, network: nn.Module, tx: optax.GradientTransformation,
                learning_rate: Schedule, *, accumulation_steps: int = 1,
-               freeze_efficientnet: bool = False):
+               freeze_efficientnet: bool = False, loss_normalization: str = "original"):
     if accumulation_steps < 1:
       raise ValueError(f"accumulation_steps must be >= 1, got {accumulation_steps}")
+    if loss_normalization not in LOSS_NORMALIZATIONS:
+      raise ValueError(f"loss_normalization: expected one of {LOSS_NORMALIZATIONS}, got "
+                       f"{loss_normalization!r}")
+    self.loss_normalization = loss_normalization
     self.network = network
     self.tx = tx
     self.learning_rate = learning_rate
@@ -161,7 +201,8 @@ class SequenceAgent:
     """(loss, token metrics, new batch_stats, grads) on one (micro-)batch."""
     def loss_fn(p):
       outputs, new_stats = self._forward(p, batch_stats, batch, rng, train=True)
-      loss = agent_loss(outputs["action_loss"], batch["pad_mask"], batch["loss_mask"])
+      loss = optimised_loss(outputs, batch["pad_mask"], batch["loss_mask"],
+                            self.loss_normalization)
       return loss, (outputs, new_stats)
 
     (loss, (outputs, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
@@ -216,6 +257,6 @@ class SequenceAgent:
     outputs, _ = self._forward(state.params, state.batch_stats, batch, None, train=False)
     weights = loss_weights(batch["pad_mask"], batch["loss_mask"])
     metrics = token_metrics(outputs, weights, self._token_slices)
-    metrics["loss"] = _pair(agent_loss(outputs["action_loss"], batch["pad_mask"],
-                                       batch["loss_mask"]))
+    metrics["loss"] = _pair(optimised_loss(outputs, batch["pad_mask"], batch["loss_mask"],
+                                           self.loss_normalization))
     return metrics

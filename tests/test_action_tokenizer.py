@@ -136,3 +136,63 @@ def test_constructor_errors():
   bad["world_vector"] = specs.BoundedArraySpec((3, 1), np.float32, "w", -1.0, 1.0)
   with pytest.raises(ValueError, match="rank 1"):
     RT1ActionTokenizer(bad, VOCAB)
+
+
+# --- float decoding rules -------------------------------------------------------------------
+
+def _world_values(tok, tokens):
+  """world_vector[0] decoded from world tokens ``tokens`` (other tokens mid-range)."""
+  grid = np.full((len(tokens), 11), 127, np.int32)
+  grid[:, 0] = 1
+  grid[:, 1] = tokens
+  return np.asarray(tok.detokenize(grid)["world_vector"])[:, 0]
+
+
+def test_lower_edge_is_the_original_formula_and_default(tokenizer):
+  assert tokenizer.float_decoding == "bin_lower_edge"
+  tokens = np.arange(VOCAB)
+  expected = tokens / (VOCAB - 1) * 2.0 - 1.0
+  np.testing.assert_allclose(_world_values(tokenizer, tokens), expected, atol=2e-7)
+  # The "no motion" token drifts by half a bin: -1/255.
+  assert _world_values(tokenizer, [127])[0] == pytest.approx(-1 / 255, abs=1e-7)
+
+
+def test_bin_centre_decodes_the_middle_of_each_bin():
+  tok = RT1ActionTokenizer(specs.rt1_action_spec(), VOCAB, specs.RT1_ACTION_ORDER,
+                           float_decoding="bin_centre")
+  tokens = np.arange(VOCAB)
+  values = _world_values(tok, tokens)
+  # Bin k holds [lo + k w, lo + (k + 1) w) with w = 2 / 255; its centre is lo + (k + 0.5) w.
+  centre = -1.0 + (tokens + 0.5) * 2.0 / 255.0
+  np.testing.assert_allclose(values[:-1], centre[:-1], atol=1e-6)
+  assert values[-1] == 1.0                      # the top token holds only a == max: clipped
+  assert values[127] == pytest.approx(0.0, abs=1e-6)
+  # Re-tokenizing a decoded value gives its token back (the centre lies inside its bin).
+  again = np.asarray(tok.tokenize(make_action(world=(0.0, 0.0, 0.0))))[0, 1]
+  assert again == 127
+
+
+def test_bin_centre_round_trip_has_no_mean_drift():
+  rng = np.random.default_rng(0)
+  values = rng.uniform(-1, 1, 20_000).astype(np.float32)
+  errors = {}
+  for rule in ("bin_lower_edge", "bin_centre"):
+    tok = RT1ActionTokenizer(specs.rt1_action_spec(), VOCAB, specs.RT1_ACTION_ORDER,
+                             float_decoding=rule)
+    action = make_action()
+    action = {k: np.repeat(v, len(values), axis=0) for k, v in action.items()}
+    action["world_vector"] = np.stack([values, values, values], -1)
+    decoded = np.asarray(tok.detokenize(tok.tokenize(action))["world_vector"])[:, 0]
+    errors[rule] = decoded - values
+  half_bin = 1.0 / 255
+  # Truncation then the lower edge: always below, by half a bin on average.
+  assert np.all(errors["bin_lower_edge"] <= 1e-6)
+  assert np.mean(errors["bin_lower_edge"]) == pytest.approx(-half_bin, rel=0.02)
+  # Centre: within half a bin either way, mean ~0.
+  assert np.max(np.abs(errors["bin_centre"])) <= half_bin + 1e-6
+  assert abs(np.mean(errors["bin_centre"])) < 0.02 * half_bin
+
+
+def test_unknown_float_decoding_is_refused():
+  with pytest.raises(ValueError, match="float_decoding"):
+    RT1ActionTokenizer(specs.rt1_action_spec(), VOCAB, float_decoding="centre")

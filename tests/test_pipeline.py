@@ -61,8 +61,10 @@ def _reference_window(episode, end, length=6):
   return image, action, real
 
 
-def test_windows_align_with_the_episodes(folder, episodes):
-  with pipeline.make_train_iterator(_config(folder), with_info=True) as iterator:
+@pytest.mark.parametrize("mask_last_step", [True, False])
+def test_windows_align_with_the_episodes(folder, episodes, mask_last_step):
+  cfg = _config(folder, mask_last_step=mask_last_step)
+  with pipeline.make_train_iterator(cfg, with_info=True) as iterator:
     for _ in range(6):
       batch, info = next(iterator)
       assert isinstance(batch["observation"]["image"], jax.Array)
@@ -77,7 +79,7 @@ def test_windows_align_with_the_episodes(folder, episodes):
         np.testing.assert_array_equal(embedding[-1],
                                       episode["observation"]["natural_language_embedding"][end])
         is_final = end == len(episode["reward"]) - 1
-        assert float(batch["loss_mask"][i]) == (0.0 if is_final else 1.0)
+        assert float(batch["loss_mask"][i]) == (0.0 if is_final and mask_last_step else 1.0)
         assert info["instruction"][i] == episode["observation"]["natural_language_instruction"]
 
 

@@ -63,6 +63,70 @@ def test_agent_loss_formula():
   np.testing.assert_allclose(sa.agent_loss(loss, pad, mask), expected, rtol=1e-6)
 
 
+def _reference_per_target(logits, labels, weights):
+  """Mean cross-entropy over the (b, t, token) targets of non-zero weight, in numpy float64."""
+  logits = np.asarray(logits, np.float64)
+  logp = logits - np.log(np.sum(np.exp(logits - logits.max(-1, keepdims=True)), -1,
+                                keepdims=True)) - logits.max(-1, keepdims=True)
+  total, count = 0.0, 0
+  for b, t, k in np.ndindex(labels.shape):
+    if weights[b, t]:
+      total += -logp[b, t, k, labels[b, t, k]]
+      count += 1
+  return total / count
+
+
+def test_per_target_loss_is_the_mean_ce_over_supervised_tokens():
+  network = FakeNetwork(dropout_rate=0.0)
+  batch = make_batch()
+  variables = init_variables(network, batch)
+  out = network.apply(variables, batch["observation"], batch["action"], train=False)
+  weights = np.asarray(sa.loss_weights(batch["pad_mask"], batch["loss_mask"]))
+  expected = _reference_per_target(out["action_logits"], np.asarray(out["action_labels"]),
+                                   weights)
+  got = sa.optimised_loss(out, batch["pad_mask"], batch["loss_mask"], "per_target")
+  np.testing.assert_allclose(got, expected, rtol=1e-5)
+  # The original divides the same cross-entropy by B * T * tokens_per_step (and by B * T).
+  a = out["action_labels"].shape[-1]
+  original = sa.optimised_loss(out, batch["pad_mask"], batch["loss_mask"], "original")
+  np.testing.assert_allclose(
+      original * (B * T) ** 2 * (TOKENS_PER_IMAGE + a) / weights.sum(), expected, rtol=1e-5)
+
+
+def test_per_target_loss_does_not_depend_on_the_batch_size():
+  network = FakeNetwork(dropout_rate=0.0)
+  batch = make_batch()
+  variables = init_variables(network, batch)
+  double = jax.tree_util.tree_map(lambda x: np.concatenate([x, x]), batch)
+  losses = {}
+  for name, data in (("single", batch), ("double", double)):
+    out = network.apply(variables, data["observation"], data["action"], train=False)
+    losses[name] = {n: float(sa.optimised_loss(out, data["pad_mask"], data["loss_mask"], n))
+                    for n in sa.LOSS_NORMALIZATIONS}
+  assert losses["double"]["per_target"] == pytest.approx(losses["single"]["per_target"],
+                                                         rel=1e-5)
+  # The original's shrinks with the batch: CE / (B * T * 19) per window, then a mean.
+  assert losses["double"]["original"] == pytest.approx(losses["single"]["original"] / 2,
+                                                       rel=1e-5)
+
+
+def test_per_target_loss_of_a_continuous_head_and_of_an_empty_batch():
+  action_loss = np.array([[1.0, 2.0], [3.0, 4.0]], np.float32)
+  pad = np.array([[True, False], [True, True]])
+  mask = np.array([1.0, 1.0], np.float32)
+  got = sa.optimised_loss({"action_loss": action_loss}, pad, mask, "per_target")
+  assert float(got) == pytest.approx((1.0 + 3.0 + 4.0) / 3)
+  none = sa.optimised_loss({"action_loss": action_loss}, pad, np.zeros(2, np.float32),
+                           "per_target")
+  assert float(none) == 0.0
+
+
+def test_unknown_loss_normalization_is_refused():
+  with pytest.raises(ValueError, match="loss_normalization"):
+    sa.SequenceAgent(FakeNetwork(), optax.sgd(1.0), optax.constant_schedule(1.0),
+                     loss_normalization="mean")
+
+
 def test_zero_nonfinite():
   grads = {"a": jnp.array([1.0, jnp.nan, 3.0]), "b": {"c": jnp.array([[jnp.inf, -jnp.inf]])}}
   clean, count = sa.zero_nonfinite(grads)

@@ -14,7 +14,7 @@ from robotics_transformer.sequence_agent import train_state as ts
 
 
 def optim(**changes) -> ml_collections.ConfigDict:
-  config = training.optimizer_config()
+  config = training.original_optimizer_config()
   config.update(changes)
   return config
 

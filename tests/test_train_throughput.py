@@ -44,3 +44,9 @@ def test_row_and_remat_select_the_model(tt):
   assert tt.remat_label(setup.model) == "off" and not setup.network.remat_layers
   with pytest.raises(ValueError, match="the bcz model has no transformer"):
     tt.build_setup("tiny", (32, 40), "float32", row="bcz", remat_layers=True)
+
+
+def test_depthwise_selects_the_formulation(tt):
+  setup = tt.build_setup("tiny", (32, 40), "float32", depthwise="grouped")
+  assert setup.network.depthwise_implementation == "grouped"
+  assert tt.build_setup("tiny", (32, 40), "float32").network.depthwise_implementation == "auto"

@@ -202,6 +202,36 @@ def test_training_mode_uses_crop_and_dropout_rngs(tiny_network, random_variables
   assert "batch_stats" in upd
 
 
+def test_batch_norm_momentum_reaches_the_efficientnet(tiny_network, random_variables,
+                                                      tiny_config):
+  """moving' = m * moving + (1 - m) * batch statistic, so (moving' - moving) / (1 - m) is the
+  same for two momenta on the same batch."""
+  images, context = _episode(tiny_config.model, 6, seed=9)
+  obs = {"image": images, "natural_language_embedding": context}
+  actions = models.dummy_actions(tiny_network, 2, 6)
+  path = ("image_tokenizer", "tokenizer", "net", "stem_bn", "mean")
+
+  def stem_mean_update(network):
+    key = jax.random.PRNGKey(3)
+    _, updates = jax.jit(lambda v: network.apply(
+        v, obs, actions, train=True, rngs={"dropout": key, "crop": key},
+        mutable=["batch_stats"]))(random_variables)
+    leaf = updates["batch_stats"]
+    for name in path:
+      leaf = leaf[name]
+    return np.asarray(leaf)
+
+  old = random_variables["batch_stats"]
+  for name in path:
+    old = old[name]
+  old = np.asarray(old)
+  assert tiny_network.batch_norm_momentum == 0.99
+  slow = (stem_mean_update(tiny_network) - old) / 0.01
+  fast = (stem_mean_update(tiny_network.clone(batch_norm_momentum=0.9)) - old) / 0.1
+  assert np.max(np.abs(slow)) > 1e-3
+  np.testing.assert_allclose(fast, slow, rtol=1e-3, atol=1e-4)
+
+
 def test_input_errors(tiny_network, random_variables, tiny_config):
   images, context = _episode(tiny_config.model, 5)
   actions = models.dummy_actions(tiny_network, 2, 5)

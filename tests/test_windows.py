@@ -50,6 +50,15 @@ def test_loss_mask_drops_the_window_ending_on_the_last_step():
   assert windows.loss_mask(np.array([False, False, True])).tolist() == [1, 1, 0]
 
 
+def test_loss_mask_keeps_the_last_step_and_its_terminate_label():
+  episode = _episode(4)
+  examples = [windows.make_window(episode, t, 6, mask_last_step=False) for t in range(4)]
+  assert [float(e["loss_mask"]) for e in examples] == [1, 1, 1, 1]
+  # The only "terminate" label (class 0) sits on the last frame of the last window.
+  assert examples[-1]["action"]["terminate_episode"][-1].tolist() == [1, 0, 0]
+  assert windows.loss_mask(np.array([False, True]), mask_last_step=False).tolist() == [1, 1]
+
+
 def test_episode_shorter_than_window():
   example = windows.make_window(_episode(2), end=1, length=6)
   assert example["pad_mask"].sum() == 2

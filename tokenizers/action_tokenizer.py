@@ -5,6 +5,14 @@ Float dimensions are clipped to the spec's bounds and discretised into ``vocab_s
 truncating cast, ``token = int32((a - min) / (max - min) * (vocab_size - 1))``, so only
 ``a == max`` reaches ``vocab_size - 1``. Discrete (int32) dimensions are one-hot vectors whose
 argmax is the token; on detokenize a token that names no class becomes class 0.
+
+Float decoding (``float_decoding``): the original returns the lower edge of a token's bin,
+``token / (vocab_size - 1) * (max - min) + min`` (``"bin_lower_edge"``), so a round trip loses
+half a bin on average and the "no motion" token 127 decodes to -0.0039 of the range, a drift
+that adds up over closed-loop steps. ``"bin_centre"`` returns the bin's centre,
+``(token + 0.5) / (vocab_size - 1) * (max - min) + min`` clipped to ``[min, max]`` (the top
+token ``vocab_size - 1`` holds only ``a == max``), so token 127 of [-1, 1] decodes to 0.0.
+Tokenize is the same under both rules.
 """
 
 from __future__ import annotations
@@ -19,6 +27,9 @@ from robotics_transformer.specs import BoundedArraySpec
 
 Array = jax.Array
 
+# The original rule (official checkpoints, parity) and the drift-free one.
+FLOAT_DECODINGS = ("bin_lower_edge", "bin_centre")
+
 
 def _is_concrete(x) -> bool:
   return not isinstance(x, jax.core.Tracer)
@@ -32,12 +43,19 @@ class RT1ActionTokenizer:
     vocab_size: number of bins per float dimension (256 in the released model).
     action_order: the order of keys in the token sequence; defaults to the spec's key order.
       Must name every key of the spec exactly once.
+    float_decoding: how detokenize maps a float token back, one of ``FLOAT_DECODINGS``
+      (module docstring; the original's ``"bin_lower_edge"`` by default).
   """
 
   def __init__(self, action_spec: Mapping[str, BoundedArraySpec], vocab_size: int,
-               action_order: Sequence[str] | None = None):
+               action_order: Sequence[str] | None = None,
+               float_decoding: str = "bin_lower_edge"):
     if vocab_size < 2:
       raise ValueError(f"vocab_size must be >= 2, got {vocab_size}")
+    if float_decoding not in FLOAT_DECODINGS:
+      raise ValueError(f"float_decoding: expected one of {FLOAT_DECODINGS}, got "
+                       f"{float_decoding!r}")
+    self._float_decoding = float_decoding
     self._action_spec = dict(action_spec)
     self._vocab_size = int(vocab_size)
     order = tuple(action_order) if action_order is not None else tuple(self._action_spec)
@@ -67,6 +85,10 @@ class RT1ActionTokenizer:
   @property
   def action_spec(self) -> dict[str, BoundedArraySpec]:
     return dict(self._action_spec)
+
+  @property
+  def float_decoding(self) -> str:
+    return self._float_decoding
 
   @property
   def vocab_size(self) -> int:
@@ -132,8 +154,10 @@ class RT1ActionTokenizer:
   def detokenize(self, action_tokens: Array) -> dict[str, Array]:
     """int tokens [..., tokens_per_action] -> action dict.
 
-    Float keys: ``token / (vocab_size - 1) * (max - min) + min``. Discrete keys: one-hot int32
-    of the token, with tokens outside [0, num_classes) mapped to class 0.
+    Float keys: ``token / (vocab_size - 1) * (max - min) + min`` (``"bin_lower_edge"``) or the
+    bin centre, ``token + 0.5`` in place of ``token`` and clipped to the bounds
+    (``"bin_centre"``). Discrete keys: one-hot int32 of the token, with tokens outside
+    [0, num_classes) mapped to class 0.
     """
     action_tokens = jnp.asarray(action_tokens)
     if action_tokens.ndim < 1 or action_tokens.shape[-1] != self.tokens_per_action:
@@ -152,5 +176,9 @@ class RT1ActionTokenizer:
       else:
         lo = jnp.asarray(spec.minimum, jnp.float32)
         hi = jnp.asarray(spec.maximum, jnp.float32)
-        action[key] = tok.astype(jnp.float32) / jnp.float32(self._vocab_size - 1) * (hi - lo) + lo
+        level = tok.astype(jnp.float32)
+        if self._float_decoding == "bin_centre":
+          level = level + jnp.float32(0.5)
+        value = level / jnp.float32(self._vocab_size - 1) * (hi - lo) + lo
+        action[key] = jnp.clip(value, lo, hi) if self._float_decoding == "bin_centre" else value
     return action

@@ -8,6 +8,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 
+from robotics_transformer.film_efficientnet.film_efficientnet_encoder import BN_MOMENTUM
 from robotics_transformer.film_efficientnet.pretrained_efficientnet_encoder import (
     EfficientNetEncoder)
 from robotics_transformer.tokenizers.token_learner import TokenLearnerModule
@@ -23,7 +24,8 @@ class RT1ImageTokenizer(nn.Module):
     embedding_output_dim: token width (the encoder's ``conv1x1`` channels).
     use_token_learner: reduce the h * w tokens to ``num_tokens`` with TokenLearner.
     num_tokens: tokens per image with TokenLearner (8 in RT-1).
-    model_variant, resolution, drop_connect_rate, padding: of the EfficientNet.
+    model_variant, resolution, drop_connect_rate, padding, batch_norm_momentum,
+      depthwise_implementation: of the EfficientNet.
     dtype: computation dtype.
   """
 
@@ -34,13 +36,17 @@ class RT1ImageTokenizer(nn.Module):
   resolution: int | None = None
   drop_connect_rate: float = 0.2
   padding: str = "keras"
+  batch_norm_momentum: float = BN_MOMENTUM
+  depthwise_implementation: str = "auto"
   dtype: Any = None
 
   def setup(self):
     self.tokenizer = EfficientNetEncoder(
         model_variant=self.model_variant, resolution=self.resolution, early_film=True,
         pooling=False, output_channels=self.embedding_output_dim,
-        drop_connect_rate=self.drop_connect_rate, padding=self.padding, dtype=self.dtype)
+        drop_connect_rate=self.drop_connect_rate, padding=self.padding,
+        batch_norm_momentum=self.batch_norm_momentum,
+        depthwise_implementation=self.depthwise_implementation, dtype=self.dtype)
     if self.use_token_learner:
       self.token_learner = TokenLearnerModule(num_tokens=self.num_tokens, dtype=self.dtype)
 

@@ -58,7 +58,7 @@ def _gato(m, full):
   else:
     m.num_layers, m.num_heads, m.feed_forward_size = 6, 4, 128
   for key in ("use_token_learner", "num_image_tokens", "image_model_variant",
-              "drop_connect_rate"):
+              "drop_connect_rate", "batch_norm_momentum"):
     del m[key]
 
 
@@ -72,7 +72,8 @@ def _bcz(m, full, scale: float = 1.0):
   m.image_resolution = None
   for key in ("token_embedding_size", "num_layers", "layer_size", "num_heads",
               "feed_forward_size", "dropout_rate", "use_token_learner", "num_image_tokens",
-              "image_model_variant", "drop_connect_rate"):
+              "image_model_variant", "drop_connect_rate", "float_decoding",
+              "batch_norm_momentum"):
     del m[key]
 
 
@@ -146,7 +147,11 @@ def training_config(row: str, base: str = "tiny", pretrained_efficientnet: str =
   config = training.get_config(base)
   model = get_config(row, base)
   config.name = model.name
+  recipe = {k: config.model[k] for k in training.TRAINING_MODEL_FIELDS}
   config.model = model.model
+  for key, value in recipe.items():
+    if key in config.model:   # the row's network has the field (BC-Z has neither)
+      config.model[key] = value
   config.data.time_sequence_length = model.model.time_sequence_length
   config.train.pretrained_efficientnet = (pretrained_efficientnet if row in PRETRAINED_ROWS
                                           else "")

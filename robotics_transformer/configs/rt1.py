@@ -25,6 +25,10 @@ def model_config() -> ml_collections.ConfigDict:
       "image_width": 320,
       # Computation dtype: "float32" or "bfloat16" (parameters stay float32).
       "dtype": "float32",
+      # The released behaviour; this project's training configs (configs/training.py) set
+      # "bin_centre" and 0.9 (a converted official checkpoint keeps these).
+      "float_decoding": "bin_lower_edge",
+      "batch_norm_momentum": 0.99,
   })
 
 

@@ -2,7 +2,8 @@
 ``train``, ``sim_eval`` and ``demo_data``.
 
 Used by ``python -m robotics_transformer.train --config=robotics_transformer/configs/
-training.py:<model>`` (no ``--config``: ``:tiny``). ``tiny`` trains on the embedded demo
+training.py:<model>`` (no ``--config``: ``:tiny``); ``<model>,original`` trains with the
+original RT-1 recipe instead (:func:`original_recipe`). ``tiny`` trains on the embedded demo
 set (generated and cached on first use); the others read ``fractal20220817_data`` from
 ``$TFDS_DATA_DIR`` (set ``--config.data.data_dir``).
 
@@ -10,10 +11,12 @@ set (generated and cached on first use); the others read ``fractal20220817_data`
   num_train_steps: optimiser steps of the run.
   accumulation_steps: micro-batches per step (``data.batch_size`` must be divisible).
   seed: parameter init and the training rng (dropout, crop).
-  optimizer: ``name`` "adam" | "adamw", ``learning_rate`` (1e-4 as the original), ``b1``,
-    ``b2``, ``eps`` (1e-7, the Keras default the original ran with), ``weight_decay`` (adamw),
-    ``schedule`` "constant" | "warmup_cosine", ``warmup_steps``, ``end_learning_rate_factor``,
-    ``grad_clip_norm`` (0: off), ``freeze_efficientnet``.
+  loss_normalization: "per_target" (mean cross-entropy per supervised token, independent of
+    the batch) or "original" (CE / (B * T * tokens_per_step)); see ``sequence_agent``.
+  optimizer: ``name`` "adam" | "adamw", ``learning_rate``, ``b1``, ``b2``, ``eps`` (1e-7, the
+    Keras default the original ran with), ``weight_decay`` (adamw), ``schedule`` "constant" |
+    "warmup_cosine", ``warmup_steps``, ``end_learning_rate_factor``, ``grad_clip_norm``
+    (0: off), ``freeze_efficientnet``.
   pretrained_efficientnet: a ``film_efficientnet.convert_keras`` output folder ("" = none):
     the EfficientNet starts from those (ImageNet) weights.
   log_every_steps, checkpoint_every_steps, eval_every_steps (offline eval on the data's eval
@@ -47,17 +50,33 @@ _CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.ca
                       "robotics_transformer")
 
 
+# Model fields that belong to the training recipe rather than the architecture: the model
+# configs keep the released values, the training configs set this project's (get_config).
+TRAINING_MODEL_FIELDS = ("float_decoding", "batch_norm_momentum")
+RECIPES = ("project", "original")
+
+
 def optimizer_config() -> ml_collections.ConfigDict:
+  """This project's optimiser: Adam, linear warmup then cosine decay to 10% of the peak."""
   return ml_collections.ConfigDict({
-      "name": "adam", "learning_rate": 1e-4, "b1": 0.9, "b2": 0.999, "eps": 1e-7,
-      "weight_decay": 0.0, "schedule": "constant", "warmup_steps": 0,
-      "end_learning_rate_factor": 0.0, "grad_clip_norm": 0.0, "freeze_efficientnet": False,
+      "name": "adam", "learning_rate": 3e-4, "b1": 0.9, "b2": 0.999, "eps": 1e-7,
+      "weight_decay": 0.0, "schedule": "warmup_cosine", "warmup_steps": 1000,
+      "end_learning_rate_factor": 0.1, "grad_clip_norm": 0.0, "freeze_efficientnet": False,
   })
+
+
+def original_optimizer_config() -> ml_collections.ConfigDict:
+  """The original RT-1's optimiser: Adam, constant learning rate 1e-4, Keras' epsilon."""
+  config = optimizer_config()
+  config.update({"learning_rate": 1e-4, "schedule": "constant", "warmup_steps": 0,
+                 "end_learning_rate_factor": 0.0})
+  return config
 
 
 def train_config() -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict({
       "num_train_steps": 100_000,
+      "loss_normalization": "per_target",
       "accumulation_steps": 1,
       "seed": 0,
       "optimizer": optimizer_config(),
@@ -73,12 +92,36 @@ def train_config() -> ml_collections.ConfigDict:
   })
 
 
-def get_config(model: str = "tiny") -> ml_collections.ConfigDict:
-  """The training config for model config ``model`` (see the module docstring)."""
+def original_recipe(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """``config`` with the original RT-1 recipe (in place; returned): constant learning rate
+  1e-4, the original loss normalisation, the last step of every episode masked out of the
+  loss, lower-edge action decoding and BatchNorm momentum 0.99."""
+  config.train.optimizer.update(original_optimizer_config())
+  config.train.loss_normalization = "original"
+  config.data.mask_last_step = True
+  for key, value in (("float_decoding", "bin_lower_edge"), ("batch_norm_momentum", 0.99)):
+    if key in config.model:
+      config.model[key] = value
+  return config
+
+
+def get_config(arg: str = "tiny") -> ml_collections.ConfigDict:
+  """The training config for ``arg`` = ``"<model>"`` or ``"<model>,<recipe>"`` (a model config
+  name; a recipe of ``RECIPES``, "project" by default; see the module docstring)."""
   # Imported here so that optimizer_config() does not need TensorFlow (GPU benchmark hosts).
   from robotics_transformer.data import config as data_config  # pylint: disable=g-import-not-at-top
+  model, _, recipe = arg.partition(",")
+  recipe = recipe or "project"
+  if recipe not in RECIPES:
+    raise ValueError(f"training config {arg!r}: recipe must be one of {RECIPES}, got "
+                     f"{recipe!r}")
   config = configs.get_config(model)
   m = config.model
+  # This project's recipe: bin-centre decoding (no half-bin drift in closed loop) and a
+  # BatchNorm decay whose moving statistics catch up within ~50 steps (0.99 keeps 30% of the
+  # initial statistics after 120 steps).
+  m.float_decoding = "bin_centre"
+  m.batch_norm_momentum = 0.9
   config.data = data_config.get_config()
   config.data.image_height = m.image_height
   config.data.image_width = m.image_width
@@ -108,5 +151,6 @@ def get_config(model: str = "tiny") -> ml_collections.ConfigDict:
     config.sim_eval.every_steps = 0
     config.sim_eval.episodes = 8
     config.sim_eval.num_worlds = 8
-    config.sim_eval.max_steps = 20
+  if recipe == "original":
+    original_recipe(config)
   return config

@@ -67,6 +67,8 @@ class WindowBatcher:
     batch_size: windows per host batch.
     window: frames per window (``time_sequence_length``).
     padding: start-of-episode padding, see :mod:`robotics_transformer.data.windows`.
+    mask_last_step: loss mask 0 for windows ending on ``is_last`` (the original; see
+      :mod:`robotics_transformer.data.windows`).
     augmentation: per-window augmentation.
     seed, process_index: determine the mixture and augmentation draws.
     pool: worker threads that build windows.
@@ -77,7 +79,8 @@ class WindowBatcher:
   def __init__(self, streams: Sequence[EpisodeStream], weights: Sequence[float], *,
                batch_size: int, window: int, padding: str, augmentation: Augmentation,
                seed: int, process_index: int, pool: concurrent.futures.ThreadPoolExecutor,
-               sequential: bool = False, num_batches: int | None = None):
+               sequential: bool = False, num_batches: int | None = None,
+               mask_last_step: bool = True):
     weights = np.asarray(weights, np.float64)
     if len(streams) == 0 or len(weights) != len(streams):
       raise ValueError(f"expected one weight per stream, got {len(weights)} weights for "
@@ -93,6 +96,7 @@ class WindowBatcher:
     self._batch_size = batch_size
     self._window = window
     self._padding = padding
+    self._mask_last_step = mask_last_step
     self._augmentation = augmentation
     self._seed = seed
     self._process_index = process_index
@@ -146,7 +150,8 @@ class WindowBatcher:
     return [(int(d), next(taken[int(d)])) for d in slots]
 
   def _build(self, batch: dict[str, Any], row: int, ref: WindowRef, is_padding: bool) -> None:
-    write_window(ref.episode, ref.end, self._window, self._padding, batch, row)
+    write_window(ref.episode, ref.end, self._window, self._padding, batch, row,
+                 self._mask_last_step)
     image = batch["observation"]["image"][row]
     if self._augmentation.crop or self._augmentation.photometric:
       rng = np.random.default_rng((self._seed, AUG_TAG, *ref.rng_key))

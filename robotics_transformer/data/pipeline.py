@@ -74,7 +74,8 @@ def _fingerprint(config: ml_collections.ConfigDict, mode: str, process_index: in
       "mode": mode, "process": [process_index, process_count], "datasets": datasets,
       **{k: config[k] for k in ("batch_size", "time_sequence_length", "image_height",
                                 "image_width", "seed", "shuffle", "segment_episodes",
-                                "episode_start_padding", "crop_augmentation")},
+                                "episode_start_padding", "crop_augmentation",
+                                "mask_last_step")},
       "held_out": sorted(config.held_out_instructions),
       "photometric": config.photometric.to_dict(),
   }
@@ -116,7 +117,8 @@ def build_batcher(config: ml_collections.ConfigDict, mode: str = "train", *,
       streams, weights, batch_size=config.batch_size // process_count,
       window=config.time_sequence_length, padding=config.episode_start_padding,
       augmentation=augmentation, seed=config.seed, process_index=process_index, pool=pool,
-      sequential=not training, num_batches=None if training else config.eval_num_batches)
+      sequential=not training, num_batches=None if training else config.eval_num_batches,
+      mask_last_step=config.mask_last_step)
 
 
 class DeviceIterator:

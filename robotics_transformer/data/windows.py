@@ -9,8 +9,11 @@ padded frames get a zero image, the episode's first embedding, zero float action
 ``terminate_episode`` = "continue" (a valid one-hot for the action tokenizer).
 ``"repeat_first"`` (as Octo) repeats frame 0 (image, embedding, action) instead.
 
-Loss mask: 0 for the window ending on the episode's last step (``is_last``), 1 otherwise, as
-the original ``SequenceAgent`` drops the windows whose step is the last of an episode.
+Loss mask: 1, or with ``mask_last_step`` (the original ``SequenceAgent``, which drops the
+windows whose step is the last of an episode) 0 for the window ending on ``is_last``. That step
+carries the episode's only ``terminate_episode`` = terminate label (the scripted experts'
+demos and fractal's), so with the original mask a policy never sees "terminate" in its loss;
+the data config's default keeps it (``mask_last_step=False``).
 """
 
 from __future__ import annotations
@@ -45,9 +48,13 @@ def window_frame_indices(end: int, length: int) -> tuple[np.ndarray, np.ndarray]
   return np.maximum(steps, 0), steps >= 0
 
 
-def loss_mask(is_last: np.ndarray) -> np.ndarray:
-  """float32 [N]: the loss weight of the window ending at each step (0 on ``is_last``)."""
-  return (~np.asarray(is_last, bool)).astype(np.float32)
+def loss_mask(is_last: np.ndarray, mask_last_step: bool = True) -> np.ndarray:
+  """float32 [N]: the loss weight of the window ending at each step (0 on ``is_last`` when
+  ``mask_last_step``, as the original; else 1 everywhere)."""
+  is_last = np.asarray(is_last, bool)
+  if not mask_last_step:
+    return np.ones(is_last.shape, np.float32)
+  return (~is_last).astype(np.float32)
 
 
 def window_buffers(leading: tuple[int, ...], length: int, frame_shape: tuple[int, ...],
@@ -67,8 +74,10 @@ def window_buffers(leading: tuple[int, ...], length: int, frame_shape: tuple[int
 
 
 def write_window(episode: DecodedEpisode, end: int, length: int, padding: str,
-                 out: dict, row: int | tuple[int, ...] = ()) -> None:
-  """Writes the window ending at step ``end`` into ``out[...][row]`` (see :func:`make_window`).
+                 out: dict, row: int | tuple[int, ...] = (), mask_last_step: bool = True
+                 ) -> None:
+  """Writes the window ending at step ``end`` into ``out[...][row]`` (see :func:`make_window`;
+  ``mask_last_step`` as :func:`loss_mask`).
 
   Frames are copied once, straight from the episode into ``out`` (a :func:`window_buffers`
   dict, e.g. a whole batch).
@@ -91,16 +100,16 @@ def write_window(episode: DecodedEpisode, end: int, length: int, padding: str,
   if padding == "zeros" and padded.any():
     image[padded] = 0
   out["pad_mask"][row] = pad_mask
-  out["loss_mask"][row] = loss_mask(episode.is_last)[end]
+  out["loss_mask"][row] = loss_mask(episode.is_last, mask_last_step)[end]
 
 
 def make_window(episode: DecodedEpisode, end: int, length: int,
-                padding: str = "zeros") -> dict:
+                padding: str = "zeros", mask_last_step: bool = True) -> dict:
   """The training example of the window ending at step ``end``.
 
   Returns ``{"observation": {"image": uint8[T, H, W, 3], "natural_language_embedding":
   f32[T, 512]}, "action": {key: [T, dim]}, "pad_mask": bool[T], "loss_mask": f32[]}``.
   """
   out = window_buffers((), length, episode.frames.shape[1:], episode.embedding.shape[-1])
-  write_window(episode, end, length, padding, out)
+  write_window(episode, end, length, padding, out, mask_last_step=mask_last_step)
   return out

@@ -122,7 +122,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                                                 abstract_variables["params"])
   agent = agent_lib.SequenceAgent(network, tx, schedule,
                                   accumulation_steps=train_cfg.accumulation_steps,
-                                  freeze_efficientnet=train_cfg.optimizer.freeze_efficientnet)
+                                  freeze_efficientnet=train_cfg.optimizer.freeze_efficientnet,
+                                  loss_normalization=train_cfg.loss_normalization)
 
   def init_state(rng):
     return agent.init_state(_initial_variables(network, config, rng), train_rng)

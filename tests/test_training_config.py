@@ -1,0 +1,57 @@
+"""configs/training.py: this project's recipe vs the original's (the RT-1 paper / gin config),
+what the embedded default evaluates, and how ablation rows inherit the recipe."""
+
+import pytest
+
+from robotics_transformer.configs import ablations, training
+
+
+@pytest.mark.parametrize("model", ["tiny", "rt1"])
+def test_project_recipe(model):
+  config = training.get_config(model)
+  assert config.model.float_decoding == "bin_centre"
+  assert config.model.batch_norm_momentum == 0.9
+  assert config.train.loss_normalization == "per_target"
+  assert config.train.optimizer.schedule == "warmup_cosine"
+  assert config.data.mask_last_step is False      # the terminate label reaches the loss
+
+
+@pytest.mark.parametrize("model", ["tiny", "rt1"])
+def test_original_recipe(model):
+  config = training.get_config(f"{model},original")
+  optim = config.train.optimizer
+  assert (optim.name, optim.learning_rate, optim.schedule, optim.eps) == (
+      "adam", 1e-4, "constant", 1e-7)
+  assert config.train.loss_normalization == "original"
+  assert config.data.mask_last_step is True
+  assert config.model.float_decoding == "bin_lower_edge"
+  assert config.model.batch_norm_momentum == 0.99
+
+
+def test_released_model_configs_keep_the_original_behaviour():
+  """A converted official checkpoint is built from these (convert_tf / convert_oxe)."""
+  from robotics_transformer import configs
+  for name in ("rt1", "rt1_multirobot", "rt1x", "tiny"):
+    model = configs.get_config(name).model
+    assert model.float_decoding == "bin_lower_edge" and model.batch_norm_momentum == 0.99
+
+
+def test_unknown_recipe():
+  with pytest.raises(ValueError, match="recipe must be one of"):
+    training.get_config("tiny,fast")
+
+
+def test_ablation_rows_inherit_the_recipe_where_their_network_has_the_fields():
+  config = ablations.training_config("autoregressive_actions")
+  assert config.model.float_decoding == "bin_centre"
+  assert config.model.batch_norm_momentum == 0.9
+  gato = ablations.training_config("gato")
+  assert gato.model.float_decoding == "bin_centre" and "batch_norm_momentum" not in gato.model
+  bcz = ablations.training_config("bcz")
+  assert "float_decoding" not in bcz.model and "batch_norm_momentum" not in bcz.model
+
+
+def test_embedded_default_evaluates_with_the_tasks_own_limits():
+  config = training.get_config("tiny")
+  assert config.sim_eval.max_steps == 0      # 0: every task's own step limit
+  assert config.demo_data.enabled
