@@ -129,3 +129,43 @@ def test_kuka_convention_is_part_of_the_fingerprint(collected_kuka):
     collect.collect_demos(out, TASKS, 2, progress=False, **KWARGS)
   with pytest.raises(ValueError, match=r"action_convention: expected one of \['kuka', 'rt1'\]"):
     collect.collect_demos(out, TASKS, 2, progress=False, action_convention="ur5", **KWARGS)
+
+
+@pytest.fixture(scope="module")
+def collected_intended(tmp_path_factory):
+  """The same episodes as ``collected``, labelled with the expert's intended world_vector."""
+  out = tmp_path_factory.mktemp("demos_intended")
+  return out, collect.collect_demos(out, TASKS, 2, progress=False, labels="intended", **KWARGS)
+
+
+def test_intended_labels_remove_the_per_step_noise_only(collected, collected_intended):
+  from robotics_transformer.data.sources import EpisodeSource
+  from robotics_transformer.sim import experts
+  executed = EpisodeSource(collected[1].dataset_dir)
+  intended = EpisodeSource(collected_intended[1].dataset_dir)
+  assert "world_vector labels: `intended`" in (collected_intended[0] / "README.md").read_text()
+  diffs, jumps = [], {"executed": [], "intended": []}
+  for i in range(2):
+    a, b = executed.read(i), intended.read(i)
+    assert a["steps/observation/image"] == b["steps/observation/image"]   # same episode run
+    for key in ("rotation_delta", "gripper_closedness_action", "terminate_episode",
+                "base_displacement_vector", "base_displacement_vertical_rotation"):
+      np.testing.assert_array_equal(b[f"steps/action/{key}"], a[f"steps/action/{key}"])
+    wa, wb = a["steps/action/world_vector"], b["steps/action/world_vector"]
+    diffs.append((wa - wb)[:-1])          # the terminate step has no motion in either
+    jumps["executed"].append(np.abs(np.diff(wa[:-1], axis=0)).mean())
+    jumps["intended"].append(np.abs(np.diff(wb[:-1], axis=0)).mean())
+  diff = np.concatenate(diffs)
+  # executed = clip(intended + noise), noise ~ N(0, WORLD_VECTOR_NOISE^2) faded near waypoints.
+  assert np.any(diff != 0)
+  assert diff.std() <= experts.WORLD_VECTOR_NOISE * 1.5
+  assert abs(diff.mean()) < experts.WORLD_VECTOR_NOISE
+  assert np.mean(jumps["intended"]) < np.mean(jumps["executed"])
+
+
+def test_labels_are_part_of_the_fingerprint(collected_intended):
+  out, _ = collected_intended
+  with pytest.raises(ValueError, match="labels"):
+    collect.collect_demos(out, TASKS, 2, progress=False, **KWARGS)
+  with pytest.raises(ValueError, match=r"labels: expected one of"):
+    collect.collect_demos(out, TASKS, 2, progress=False, labels="clean", **KWARGS)

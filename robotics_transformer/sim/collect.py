@@ -20,6 +20,11 @@ failures (``<out>/collect_state.json``), and raises if the arguments differ.
 Kuka convention (:func:`robotics_transformer.data.adapters.to_kuka_convention`: the gripper
 as a close command in [0, 1]), to be read back with the ``"sim_kuka"`` data adapter, as the
 paper absorbs the Kuka robot's data (Sec. 6.3). The feature spec is the fractal one either way.
+
+``labels`` picks which ``world_vector`` is stored (:data:`LABELS`): ``"executed"`` (default),
+the noisy command the simulator ran, or ``"intended"``, the expert's command before its
+per-step noise (``ScriptedExpert``): the episode still visits the states the noise leads to,
+but each is labelled with the expert's clean correction from there.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from robotics_transformer.sim.suites import parse_tasks  # also collect.parse_ta
 from robotics_transformer.sim.tasks import STEP_LIMITS, Task
 
 STATE_FILE = "collect_state.json"
+LABELS = ("executed", "intended")
 # How actions are stored: name -> function of the RT-1 action dict {key: [T, dim]}.
 ACTION_CONVENTIONS: dict[str, Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]] = {
     "rt1": lambda action: action,
@@ -72,18 +78,24 @@ def episode_schedule(num_tasks: int, seed: int, episode: int) -> int:
 
 
 def _config_fingerprint(tasks, seed, height, width, encoder_name, keep_failures,
-                        action_convention="rt1") -> str:
+                        action_convention="rt1", labels="executed") -> str:
   fields = {"tasks": [repr(t) for t in tasks], "seed": seed, "image": [height, width],
             "encoder": encoder_name, "keep_failures": keep_failures}
   if action_convention != "rt1":  # left out by default: earlier collections still resume
     fields["action_convention"] = action_convention
+  if labels != "executed":
+    fields["labels"] = labels
   text = json.dumps(fields)
   return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _episode_steps(trajectory, world: int, length: int, instruction: str, success: bool,
-                   terminated: bool, store_actions=ACTION_CONVENTIONS["rt1"]) -> dict:
+                   terminated: bool, store_actions=ACTION_CONVENTIONS["rt1"],
+                   labels: str = "executed") -> dict:
   take = lambda x: np.asarray(x[:length, world])  # noqa: E731
+  action = {k: take(v) for k, v in trajectory["action"].items()}
+  if labels == "intended":
+    action["world_vector"] = take(trajectory["agent_record"]["world_vector"])
   reward = np.zeros(length, np.float32)
   reward[-1] = float(success)
   is_terminal = np.zeros(length, bool)
@@ -93,7 +105,7 @@ def _episode_steps(trajectory, world: int, length: int, instruction: str, succes
                       "natural_language_embedding": take(trajectory["record"]["embedding"]),
                       "natural_language_instruction": instruction,
                       **{k: take(v) for k, v in trajectory["record"]["robot"].items()}},
-      "action": store_actions({k: take(v) for k, v in trajectory["action"].items()}),
+      "action": store_actions(action),
       "reward": reward, "is_terminal": is_terminal,
   }
 
@@ -114,15 +126,18 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
                   name: str = "classroom_demos", version: str = "1.0.0",
                   encoder: str = "usem3", episodes_per_shard: int = 32,
                   keep_failures: bool = False, action_convention: str = "rt1",
-                  progress: bool = True) -> CollectResult:
+                  labels: str = "executed", progress: bool = True) -> CollectResult:
   """Collects ``episodes`` scripted-expert episodes of ``tasks`` into ``out_dir``.
 
-  See the module docstring for the layout, schedule, resumability and ``action_convention``
-  (a key of :data:`ACTION_CONVENTIONS`). Returns a :class:`CollectResult`.
+  See the module docstring for the layout, schedule, resumability, ``action_convention``
+  (a key of :data:`ACTION_CONVENTIONS`) and ``labels`` (one of :data:`LABELS`). Returns a
+  :class:`CollectResult`.
   """
   if action_convention not in ACTION_CONVENTIONS:
     raise ValueError(f"action_convention: expected one of {sorted(ACTION_CONVENTIONS)}, got "
                      f"{action_convention!r}")
+  if labels not in LABELS:
+    raise ValueError(f"labels: expected one of {LABELS}, got {labels!r}")
   tasks = list(tasks)
   if episodes < 1:
     raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -132,7 +147,7 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
   os.makedirs(out_dir, exist_ok=True)
   encoder_impl = make_encoder(encoder)
   fingerprint = _config_fingerprint(tasks, seed, height, width, encoder_impl.name,
-                                    keep_failures, action_convention)
+                                    keep_failures, action_convention, labels)
   state_path = os.path.join(out_dir, STATE_FILE)
   state = {"fingerprint": fingerprint, "failed": {}, "attempted_batches": []}
   if os.path.exists(state_path):
@@ -140,8 +155,8 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
       state = json.load(f)
     if state["fingerprint"] != fingerprint:
       raise ValueError(f"{out_dir} holds a collection with different tasks, seed, image size, "
-                       "encoder, keep_failures or action_convention; use another --out or the "
-                       "same arguments")
+                       "encoder, keep_failures, action_convention or labels; use another --out "
+                       "or the same arguments")
 
   cache = EmbeddingCache(encoder_impl, os.path.join(out_dir, "embeddings.json"))
   env = ClassroomEnv(tasks, num_worlds, EnvConfig(height=height, width=width),
@@ -159,7 +174,9 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
     agent = expert.init(start, jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys))
     final, _, trajectory = rollout(env, expert.act, agent, start,
                                    jax.random.fold_in(keys[0], 11), num_steps, record=record,
-                                   stop_when_done=True)
+                                   stop_when_done=True,
+                                   record_agent=lambda s: {"world_vector":
+                                                           s.intended_world_vector})
     return final.success, final.terminated, trajectory
 
   writer = FractalRLDSWriter(out_dir, name, version, image_shape=(height, width, 3),
@@ -196,7 +213,8 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
             continue
         writer.add_episode(
             _episode_steps(trajectory, w, int(lengths[w]), task.instruction, bool(success[w]),
-                           bool(terminated[w]), ACTION_CONVENTIONS[action_convention]),
+                           bool(terminated[w]), ACTION_CONVENTIONS[action_convention],
+                           labels),
             episode_metadata=_metadata(task, bool(success[w])), key=key)
         bar.update(1)
       state["attempted_batches"] = sorted(done_batches | {batch})
@@ -210,7 +228,7 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
   result = CollectResult(writer.dataset_dir, writer.num_episodes,
                          len(done_batches) * num_worlds, failures)
   _write_card(out_dir, result, tasks, seed, height, width, encoder_impl.name, env.substeps,
-              keep_failures, action_convention)
+              keep_failures, action_convention, labels)
   return result
 
 
@@ -222,7 +240,7 @@ def _save_json(path: str, payload: dict) -> None:
 
 
 def _write_card(out_dir, result: CollectResult, tasks, seed, height, width, encoder_name,
-                substeps, keep_failures, action_convention="rt1") -> None:
+                substeps, keep_failures, action_convention="rt1", labels="executed") -> None:
   per_skill: dict[str, int] = {}
   for t in tasks:
     per_skill[t.skill.label] = per_skill.get(t.skill.label, 0) + 1
@@ -245,6 +263,9 @@ def _write_card(out_dir, result: CollectResult, tasks, seed, height, width, enco
       f"- actions stored in the `{action_convention}` convention"
       + (" (gripper as a close command in [0, 1]; read with the `sim_kuka` data adapter)"
          if action_convention == "kuka" else " (the RT-1 action dict as the experts wrote it)"),
+      f"- world_vector labels: `{labels}`"
+      + (" (the expert's command before its per-step noise; the noisy one was executed)"
+         if labels == "intended" else " (the command the simulator executed)"),
       f"- tasks: {len(tasks)} ({', '.join(f'{k}: {v}' for k, v in sorted(per_skill.items()))})",
       "",
       "## Instructions",
@@ -263,7 +284,8 @@ def main(argv):
                          num_worlds=_WORLDS.value, height=_HEIGHT.value, width=_WIDTH.value,
                          seed=_SEED.value, name=_NAME.value, version=_VERSION.value,
                          encoder=_ENCODER.value, episodes_per_shard=_SHARD.value,
-                         keep_failures=_KEEP.value, action_convention=_ACTIONS.value)
+                         keep_failures=_KEEP.value, action_convention=_ACTIONS.value,
+                         labels=_LABELS.value)
   print(f"wrote {result.episodes_written} episodes to {result.dataset_dir} "
         f"({result.episodes_attempted} attempted, failures {result.failures or 'none'})")
 
@@ -287,4 +309,7 @@ if __name__ == "__main__":
   _ACTIONS = flags.DEFINE_enum("action_convention", "rt1", sorted(ACTION_CONVENTIONS),
                                "How actions are stored: rt1 (as the experts wrote them) or "
                                "kuka (gripper as a close command; read with adapter sim_kuka).")
+  _LABELS = flags.DEFINE_enum("labels", "executed", list(LABELS),
+                              "world_vector labels: executed (the noisy command run) or intended "
+                              "(the expert's command before its per-step noise).")
   app.run(main)

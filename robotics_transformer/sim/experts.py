@@ -12,7 +12,10 @@ jittable function of (expert state, env state, rng) vectorised over worlds.
 
 Noise: every episode draws its own speed, grasp offset, hand-yaw offset, placement gap and
 release height; every step adds Gaussian noise to ``world_vector`` that fades out within one
-step's reach of the waypoint (so precise moves like hooking a drawer handle still land).
+step's reach of the waypoint (so precise moves like hooking a drawer handle still land). The
+expert state keeps the step's intended ``world_vector`` (before that per-step noise,
+``ExpertState.intended_world_vector``), so demonstrations can execute the noisy action, which
+visits recovery states, while labelling the clean one (``sim.collect``'s ``labels``).
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ class ExpertState:
   place_gap: jnp.ndarray
   release_drop: jnp.ndarray
   key: jnp.ndarray             # [N] per-world keys of the per-step noise
+  intended_world_vector: jnp.ndarray  # [N, 3] the last action's world_vector before its noise
 
 
 @dataclasses.dataclass
@@ -199,7 +203,11 @@ def _knock_over(c: _Ctx):
   push_z = c.o0[:, 2] + 0.6 * c.rest
   start = c.o0[:, :2] - push_dir * (c.footprint + 0.05)[:, None]
   end = c.o0[:, :2] + push_dir * 0.10
-  yaw = side * jnp.pi / 2          # hand x along the push: the fingers' narrow side leads
+  # Hand y (the fingers' opening axis) along the push, so one closed finger's outer face
+  # leads and the push holds it against its closed stop. With the hand x along the push the
+  # seam between the two pads led, the object wedged them apart and the rising hand carried
+  # it up between them (a scoop, not a knock: issue 26).
+  yaw = c.base_yaw + geometry.nearest_half_turn(-c.base_yaw)
   return [
       _phase(MOVE, _xyz(start, jnp.maximum(c.start_z, push_z + 0.12)), yaw, 0, 1.0),
       _phase(MOVE, _xyz(start, push_z), yaw, 0, 1.0),
@@ -276,7 +284,7 @@ def _dummy_context() -> _Ctx:
   state = ExpertState(phase=v1, phase_steps=v1, waypoint_pos=v3, waypoint_yaw=v1,
                       waypoint_pitch=v1, waypoint_close=v1, grasp_yaw=v1, start_z=v1,
                       speed=v1, grasp_offset=v2, yaw_offset=v1, place_gap=v1,
-                      release_drop=v1, key=v1)
+                      release_drop=v1, key=v1, intended_world_vector=v3)
   return _Ctx(o=v3, o0=v3, t=v3, t0=v3, tcp=v3, hold_offset=v3, grasp_xy=v2, grasp_z=v1,
               grasp_yaw=v1, open_close=v1, release_close=v1, rest=v1, footprint=v1,
               target_footprint=v1, drawer_opening=v1, drawer_pos=v3, drawer=v1, goal_xy=v2,
@@ -345,7 +353,8 @@ class ScriptedExpert:
         yaw_offset=centred(3, 0.05),
         place_gap=0.03 + centred(4, 0.01),
         release_drop=0.011 + centred(5, 0.003),
-        key=jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+        key=jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys),
+        intended_world_vector=jnp.zeros((n, 3)))
 
   def act(self, state: ExpertState, env_state: EnvState, rng: jnp.ndarray
           ) -> tuple[dict[str, jnp.ndarray], ExpertState]:
@@ -386,8 +395,8 @@ class ScriptedExpert:
     done = self._kinds[skill, phase] == DONE
     del rng  # the noise comes from the per-world keys
     split = jax.vmap(jax.random.split)(state.key)
-    state = state.replace(key=split[:, 0])
-    return self._action(env_state, view, state, done, split[:, 1]), state
+    action, intended = self._action(env_state, view, state, done, split[:, 1])
+    return action, state.replace(key=split[:, 0], intended_world_vector=intended)
 
   # --- helpers --------------------------------------------------------------------------------
 
@@ -463,6 +472,7 @@ class ScriptedExpert:
     return pos_err, rot_err
 
   def _action(self, env_state, view, state, done, keys):
+    """(RT-1 action dict [N, ...], world_vector [N, 3] before the per-step noise)."""
     wp_pos, wp_yaw = state.waypoint_pos, state.waypoint_yaw
     wp_pitch, wp_close = state.waypoint_pitch, state.waypoint_close
     base_xy, base_yaw = view.base_pose[:, :2], view.base_pose[:, 2]
@@ -474,6 +484,7 @@ class ScriptedExpert:
     move = delta * jnp.minimum(1.0, state.speed[:, None] / jnp.maximum(largest, 1e-9))
     fade = jnp.minimum(1.0, largest)
     noise = jax.vmap(lambda k: jax.random.normal(k, (3,)))(keys) * WORLD_VECTOR_NOISE * fade
+    intended = jnp.where(done[:, None], 0.0, jnp.clip(move, -1.0, 1.0))
     move = move + (noise if self._noise else 0.0)
     move = jnp.where(done[:, None], 0.0, jnp.clip(move, -1.0, 1.0))
     yaw_delta = geometry.wrap_angle(wp_yaw - base_yaw - cmd[:, 6])
@@ -491,4 +502,4 @@ class ScriptedExpert:
         "base_displacement_vertical_rotation": jnp.zeros(
             (n, *spec["base_displacement_vertical_rotation"].shape)),
         "terminate_episode": terminate,
-    }
+    }, intended.astype(jnp.float32)

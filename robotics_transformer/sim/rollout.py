@@ -35,10 +35,12 @@ def from_policy_fn(policy_fn: PolicyFn) -> Agent:
 def rollout(env: ClassroomEnv, act: Agent, agent_state: Any, env_state: EnvState,
             rng: jnp.ndarray, num_steps: int, record_images: bool = True,
             record: Callable[[EnvState], dict[str, jnp.ndarray]] | None = None,
-            stop_when_done: bool = False) -> tuple[EnvState, Any, dict[str, Any]]:
+            stop_when_done: bool = False,
+            record_agent: Callable[[Any], dict[str, jnp.ndarray]] | None = None
+            ) -> tuple[EnvState, Any, dict[str, Any]]:
   """Runs ``num_steps`` control steps of every world (call it inside ``jax.jit`` with
-  ``env``, ``act``, ``num_steps``, ``record_images``, ``record`` and ``stop_when_done``
-  fixed).
+  ``env``, ``act``, ``num_steps``, ``record_images``, ``record``, ``stop_when_done`` and
+  ``record_agent`` fixed).
 
   With ``stop_when_done`` the loop (a ``jax.lax.while_loop``) stops as soon as every world's
   episode has ended; the trajectory keeps its [num_steps, ...] shape and the steps not run are
@@ -49,8 +51,9 @@ def rollout(env: ClassroomEnv, act: Agent, agent_state: Any, env_state: EnvState
     (final env state, final agent state, trajectory) where trajectory holds, per step t
     ([T, N, ...]): ``image`` (if ``record_images``), ``action`` (dict), ``active``,
     ``step`` (the env's step counter before the action), ``record(state)`` under "record"
-    (if given; computed on the state the agent saw) and, after the action, ``done`` and
-    ``success``.
+    (if given; computed on the state the agent saw), ``record_agent(agent_state)`` under
+    "agent_record" (if given; the agent's state after it acted, e.g. an expert's intended
+    action) and, after the action, ``done`` and ``success``.
   """
   def body(carry, key):
     state, agent = carry
@@ -62,6 +65,8 @@ def rollout(env: ClassroomEnv, act: Agent, agent_state: Any, env_state: EnvState
       out["image"] = state.image
     if record is not None:
       out["record"] = record(state)
+    if record_agent is not None:
+      out["agent_record"] = record_agent(agent)
     return (following, agent), out
 
   keys = jax.random.split(rng, num_steps)
