@@ -1,14 +1,22 @@
-"""FractalRLDSWriter: round trip through tfds.builder_from_directory, resume, validation."""
+"""FractalRLDSWriter: round trip through tfds.builder_from_directory, resume, validation.
+
+The reference for the files is TFDS with TensorFlow: its ``encode_example`` (images through
+``tf.image.encode_*``), ``ExampleSerializer`` and ``tf.io.TFRecordWriter``, i.e. what this writer
+wrote before it stopped using TensorFlow; tests against it are skipped without TensorFlow.
+"""
 
 import os
 
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
+from tensorflow_datasets.core import example_serializer
 
-from robotics_transformer.data import rlds_writer, synthetic
+from robotics_transformer.data import (fractal_schema, image_ops, rlds_writer, sources,
+                                       synthetic, tfrecord)
 
 SHAPE = (8, 10, 3)
+NEEDS_TF = "the reference reader/writer (TFDS with TensorFlow) needs the 'tf' extra"
 
 
 def _episode(num_steps, seed=0):
@@ -16,6 +24,7 @@ def _episode(num_steps, seed=0):
 
 
 def _read_all(dataset_dir):
+  pytest.importorskip("tensorflow", reason=NEEDS_TF)
   builder = tfds.builder_from_directory(dataset_dir)
   return list(tfds.as_numpy(builder.as_dataset(split="train")))
 
@@ -56,6 +65,59 @@ def test_jpeg_images_are_close(tmp_path):
   assert np.abs(image - episode["observation"]["image"]).mean() < 8.0
 
 
+def _tf_reference_shard(path, episodes, metadata, image_shape, image_encoding):
+  """Writes ``episodes`` as one TFRecord shard the TensorFlow way (the former writer)."""
+  tf = pytest.importorskip("tensorflow", reason=NEEDS_TF)
+  features = fractal_schema.fractal_features(image_shape, image_encoding)
+  serializer = example_serializer.ExampleSerializer(features.get_serialized_info())
+  with tf.io.TFRecordWriter(os.fspath(path)) as file_writer:
+    for steps in episodes:
+      example = {"steps": rlds_writer.validate_episode_steps(steps, image_shape),
+                 **rlds_writer._validate_metadata(metadata)}  # pylint: disable=protected-access
+      file_writer.write(serializer.serialize_example(features.encode_example(example)))
+
+
+@pytest.mark.parametrize("image_shape", [(64, 80, 3), (37, 53, 3), (256, 320, 3)])
+def test_jpeg_shards_are_byte_identical_to_tensorflow(tmp_path, image_shape):
+  episodes = [synthetic.synthetic_episode(np.random.default_rng(n), n, image_shape)
+              for n in (1, 4, 2)]
+  meta = {"aspects": {"success": True}, "attributes": {"env": 3, "env_name": "kitchen"}}
+  with rlds_writer.FractalRLDSWriter(tmp_path / "new", "toy", image_shape=image_shape,
+                                     episodes_per_shard=3) as writer:
+    for episode in episodes:
+      writer.add_episode(episode, episode_metadata=meta)
+  reference = tmp_path / "reference.tfrecord"
+  _tf_reference_shard(reference, episodes, meta, image_shape, "jpeg")
+  written = os.path.join(writer.dataset_dir, "toy-train.tfrecord-00000")
+  with open(written, "rb") as f:
+    got = f.read()
+  expected = reference.read_bytes()
+  assert len(got) == len(expected)
+  assert got == expected
+
+
+def test_png_shard_matches_tensorflow_after_decoding(tmp_path):
+  """PNG bytes differ from libpng's (TF's); everything else is equal, pixels are lossless."""
+  episode = _episode(3)
+  with rlds_writer.FractalRLDSWriter(tmp_path / "new", "toy", image_shape=SHAPE,
+                                     image_encoding="png") as writer:
+    writer.add_episode(episode)
+  reference = tmp_path / "reference.tfrecord"
+  _tf_reference_shard(reference, [episode], None, SHAPE, "png")
+  leaves = sources.EpisodeSource(writer.dataset_dir).leaves
+  (ours,) = tfrecord.read_tfrecord(os.path.join(writer.dataset_dir, "toy-train.tfrecord-00000"))
+  (theirs,) = tfrecord.read_tfrecord(reference)
+  ours, theirs = sources.parse_episode(ours, leaves), sources.parse_episode(theirs, leaves)
+  for key in leaves:
+    if key == "steps/observation/image":
+      for parsed in (ours, theirs):
+        np.testing.assert_array_equal(
+            np.stack([image_ops.decode_image(b) for b in parsed[key]]),
+            episode["observation"]["image"])
+    else:
+      np.testing.assert_array_equal(np.asarray(ours[key]), np.asarray(theirs[key]), err_msg=key)
+
+
 def test_array_record_round_trip(tmp_path):
   episode = _episode(4)
   with rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE,
@@ -76,7 +138,7 @@ def test_crash_keeps_finished_shards_and_resume_skips_them(tmp_path):
   for leftover in ("toy-train.tfrecord-00002", "toy-train.tfrecord-00002.tmp"):
     with open(os.path.join(writer.dataset_dir, leftover), "wb") as f:
       f.write(b"half a shard")
-  assert len(_read_all(writer.dataset_dir)) == 4  # readable: finished shards only
+  assert len(sources.EpisodeSource(writer.dataset_dir)) == 4  # finished shards only
   resumed = rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE,
                                           episodes_per_shard=2)
   assert resumed.completed_keys == {"ep0", "ep1", "ep2", "ep3"}
@@ -88,7 +150,7 @@ def test_crash_keeps_finished_shards_and_resume_skips_them(tmp_path):
   for i in range(4, 7):
     resumed.add_episode(_episode(2, seed=i), key=f"ep{i}")
   resumed.close()
-  assert len(_read_all(resumed.dataset_dir)) == 7
+  assert len(sources.EpisodeSource(resumed.dataset_dir)) == 7
 
 
 def test_resume_with_other_config_is_refused(tmp_path):

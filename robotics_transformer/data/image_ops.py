@@ -1,6 +1,8 @@
 """Per-frame image operations of the input pipeline (numpy / Pillow; Pillow releases the GIL).
 
 * :func:`decode_image`: JPEG/PNG bytes -> uint8 [H, W, 3].
+* :func:`encode_image`: uint8 [H, W, 3] -> JPEG/PNG bytes, as the RLDS writer stores them (JPEG
+  byte-identical to ``tf.image.encode_jpeg`` with its defaults, which TFDS uses).
 * :func:`resize_image`: to the model's input size (Pillow bilinear, which low-pass filters when
   shrinking); done once per frame, before windowing.
 * :func:`pad_then_crop`: the original's training augmentation (``convert_dtype_and_crop_images``
@@ -34,6 +36,32 @@ def decode_image(data: bytes, expected_shape: tuple[int | None, ...] | None = No
     raise ValueError(f"{where}: expected decoded shape {tuple(expected_shape)}, found "
                      f"{array.shape}")
   return array
+
+
+# tf.image.encode_jpeg's defaults (quality 95, 4:2:0 chroma subsampling, JFIF density 300 x 300
+# dots per inch, baseline, standard Huffman tables): what tfds.features.Image writes with TF.
+_JPEG_OPTIONS = {"quality": 95, "subsampling": 2, "dpi": (300, 300), "optimize": False,
+                 "progressive": False}
+# tf.image.encode_png's default compression (-1) is zlib's default level, 6.
+_PNG_OPTIONS = {"compress_level": 6}
+
+
+def encode_image(image: np.ndarray, encoding: str) -> bytes:
+  """Encodes uint8 [H, W, 3] as ``encoding`` ("jpeg" or "png") with Pillow.
+
+  JPEG bytes equal ``tf.image.encode_jpeg(image)`` (both use libjpeg-turbo with the options
+  above). PNG is lossless, but its bytes differ from ``tf.image.encode_png``'s (libpng chooses
+  row filters and zlib parameters differently from Pillow).
+  """
+  image = np.asarray(image)
+  if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+    raise ValueError(f"encode_image: expected uint8 [H, W, 3], got {image.dtype} {image.shape}")
+  options = {"jpeg": _JPEG_OPTIONS, "png": _PNG_OPTIONS}.get(encoding)
+  if options is None:
+    raise ValueError(f"encode_image: encoding expected 'jpeg' or 'png', got {encoding!r}")
+  buffer = io.BytesIO()
+  Image.fromarray(image).save(buffer, format=encoding.upper(), **options)
+  return buffer.getvalue()
 
 
 def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:

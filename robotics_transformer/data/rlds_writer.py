@@ -40,6 +40,12 @@ temporary files and shard files not recorded in the state are deleted, and
 ``completed_keys`` / ``num_episodes`` report what is already written, so a re-run skips it.
 Episodes of a shard that was not finished when the process died are lost and must be
 re-generated (they are not in ``completed_keys``). One writer per folder at a time.
+
+No TensorFlow: images are encoded with Pillow (:func:`image_ops.encode_image`), examples
+serialised by TFDS's ``ExampleSerializer`` (its own copy of the ``tf.train.Example`` proto) and
+TFRecord files framed by :mod:`robotics_transformer.data.tfrecord`. The files are the bytes that
+TFDS's encoding and ``tf.io.TFRecordWriter`` write (JPEG images; PNG images are lossless but not
+byte-equal to ``tf.image.encode_png``'s).
 """
 
 from __future__ import annotations
@@ -47,22 +53,24 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import tensorflow as tf
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import example_serializer
 from tensorflow_datasets.core import naming
 from tensorflow_datasets.core.utils.lazy_imports_utils import array_record_module
 
 from robotics_transformer.data import fractal_schema
+from robotics_transformer.data import image_ops
+from robotics_transformer.data import tfrecord
 from robotics_transformer.data.fractal_schema import fractal_features
 
 __all__ = [
     "FractalRLDSWriter", "fractal_features", "default_episode_metadata", "zero_robot_state",
-    "validate_episode_steps", "STATE_FILENAME",
+    "validate_episode_steps", "STATE_FILENAME", "EpisodeSerializer", "write_shard",
+    "shard_template", "write_dataset_info",
 ]
 
 STATE_FILENAME = "rlds_writer_state.json"
@@ -209,6 +217,71 @@ def _validate_metadata(metadata: Mapping[str, Any] | None) -> dict[str, dict[str
   return full
 
 
+class EpisodeSerializer:
+  """Episode dicts (numpy, images as uint8 arrays) -> serialised ``tf.train.Example`` bytes.
+
+  Images are encoded here with :func:`image_ops.encode_image` and handed to TFDS as bytes, so
+  TFDS never needs TensorFlow's image encoders; the rest is TFDS's ``encode_example`` and
+  ``ExampleSerializer``. Does not validate (see :func:`validate_episode_steps`).
+  """
+
+  def __init__(self, features: tfds.features.FeaturesDict, image_encoding: str):
+    self.features = features
+    self.image_encoding = image_encoding
+    self._serializer = example_serializer.ExampleSerializer(features.get_serialized_info())
+
+  def __call__(self, example: Mapping[str, Any]) -> bytes:
+    """Serialises ``{"steps": {..., "observation": {"image": uint8 [T, H, W, 3]}}, ...}``."""
+    steps = example["steps"]
+    observation = dict(steps["observation"])
+    observation["image"] = [image_ops.encode_image(frame, self.image_encoding)
+                            for frame in np.asarray(observation["image"])]
+    example = {**example, "steps": {**steps, "observation": observation}}
+    return self._serializer.serialize_example(self.features.encode_example(example))
+
+
+def shard_template(dataset_dir: str, name: str, split: str,
+                   file_format: str) -> naming.ShardedFileTemplate:
+  """Shard file names ``<name>-<split>.<tfrecord|array_record>-<5-digit index>``."""
+  return naming.ShardedFileTemplate(
+      data_dir=dataset_dir, template=_SHARD_TEMPLATE, dataset_name=name, split=split,
+      filetype_suffix=tfds.core.FileFormat.from_value(file_format).file_suffix)
+
+
+def write_shard(path: str, records: Sequence[bytes], file_format: str) -> None:
+  """Writes ``records`` to ``path`` as one TFRecord or ArrayRecord file, atomically (via .tmp)."""
+  tmp_path = f"{path}.tmp"
+  if file_format == "tfrecord":
+    tfrecord.write_tfrecord(tmp_path, records)
+  elif file_format == "array_record":
+    file_writer = array_record_module.ArrayRecordWriter(tmp_path, "group_size:1")
+    for record in records:
+      file_writer.write(record)
+    file_writer.close()
+  else:
+    raise ValueError(f"file_format: expected one of {_FILE_FORMATS}, got {file_format!r}")
+  os.replace(tmp_path, path)
+
+
+def write_dataset_info(dataset_dir: str, name: str, version: str,
+                       features: tfds.features.FeaturesDict, file_format: str, split: str,
+                       shard_lengths: Sequence[int], num_bytes: int,
+                       description: str = "") -> None:
+  """Writes ``dataset_info.json`` and ``features.json`` of one split into ``dataset_dir``."""
+  info = tfds.core.DatasetInfo(
+      builder=tfds.core.DatasetIdentity(
+          name=name, version=tfds.core.Version(version), data_dir=dataset_dir,
+          module_name=__name__),
+      description=description or
+      f"RLDS episodes in the {fractal_schema.FRACTAL_NAME} feature schema.",
+      features=features)
+  info.set_file_format(file_format)
+  info.set_splits(tfds.core.SplitDict([tfds.core.SplitInfo(
+      name=split, shard_lengths=list(shard_lengths), num_bytes=int(num_bytes),
+      filename_template=shard_template(dataset_dir, name, split, file_format))]))
+  info.write_to_directory(dataset_dir)
+
+
 class FractalRLDSWriter:
   """Writes episodes in the fractal RLDS schema, one shard of episodes at a time, resumably.
 
@@ -246,11 +319,8 @@ class FractalRLDSWriter:
     self._episodes_per_shard = int(episodes_per_shard)
     self._dir = os.path.join(os.fspath(data_dir), name, self._version)
     self._features = fractal_features(self._image_shape, image_encoding)
-    self._serializer = example_serializer.ExampleSerializer(
-        self._features.get_serialized_info())
-    self._template = naming.ShardedFileTemplate(
-        data_dir=self._dir, template=_SHARD_TEMPLATE, dataset_name=name, split=split,
-        filetype_suffix=tfds.core.FileFormat.from_value(file_format).file_suffix)
+    self._serialize = EpisodeSerializer(self._features, image_encoding)
+    self._template = shard_template(self._dir, name, split, file_format)
     self._pending: list[tuple[str, bytes]] = []
     self._closed = False
     os.makedirs(self._dir, exist_ok=True)
@@ -297,8 +367,7 @@ class FractalRLDSWriter:
                  **_validate_metadata(episode_metadata)}
     except (KeyError, ValueError, TypeError) as e:
       raise type(e)(f"episode {key!r}: {e.args[0]}") from None
-    encoded = self._features.encode_example(example)
-    self._pending.append((key, self._serializer.serialize_example(encoded)))
+    self._pending.append((key, self._serialize(example)))
     if len(self._pending) >= self._episodes_per_shard:
       self.flush()
 
@@ -308,18 +377,8 @@ class FractalRLDSWriter:
       return
     index = len(self._shards)
     path = os.fspath(self._template.sharded_filepath(shard_index=index, num_shards=None))
-    tmp_path = f"{path}.tmp"
     records = [record for _, record in self._pending]
-    if self._file_format == "tfrecord":
-      with tf.io.TFRecordWriter(tmp_path) as file_writer:
-        for record in records:
-          file_writer.write(record)
-    else:
-      file_writer = array_record_module.ArrayRecordWriter(tmp_path, "group_size:1")
-      for record in records:
-        file_writer.write(record)
-      file_writer.close()
-    os.replace(tmp_path, path)
+    write_shard(path, records, self._file_format)
     self._shards.append({"file": os.path.basename(path),
                          "keys": [key for key, _ in self._pending],
                          "num_bytes": sum(len(r) for r in records)})
@@ -382,16 +441,6 @@ class FractalRLDSWriter:
         os.remove(os.path.join(self._dir, filename))
 
   def _write_dataset_info(self) -> None:
-    info = tfds.core.DatasetInfo(
-        builder=tfds.core.DatasetIdentity(
-            name=self._name, version=tfds.core.Version(self._version), data_dir=self._dir,
-            module_name=__name__),
-        description=self._description or
-        f"RLDS episodes in the {fractal_schema.FRACTAL_NAME} feature schema.",
-        features=self._features)
-    info.set_file_format(self._file_format)
-    info.set_splits(tfds.core.SplitDict([tfds.core.SplitInfo(
-        name=self._split, shard_lengths=[len(s["keys"]) for s in self._shards],
-        num_bytes=sum(s["num_bytes"] for s in self._shards),
-        filename_template=self._template)]))
-    info.write_to_directory(self._dir)
+    write_dataset_info(self._dir, self._name, self._version, self._features, self._file_format,
+                       self._split, [len(s["keys"]) for s in self._shards],
+                       sum(s["num_bytes"] for s in self._shards), self._description)

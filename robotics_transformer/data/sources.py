@@ -8,9 +8,10 @@ the network for it). The folder is opened with ``tfds.builder_from_directory``; 
 TFDS's own split slicing, so train/validation splits are by episode.
 
 Episodes are read by index (random access): TFRecord shards are indexed once by scanning the
-record headers (8-byte length, 4-byte CRC, payload, 4-byte CRC; payload CRCs are not checked),
-ArrayRecord shards through ``ArrayRecordReader``. A record is parsed with the protobuf
-``tf.train.Example`` parser straight into numpy: one flat dict per episode, keyed by the
+record headers (:mod:`robotics_transformer.data.tfrecord`; header CRCs checked then, a record's
+data CRC when it is read), ArrayRecord shards through ``ArrayRecordReader``. A record is parsed
+with TFDS's copy of the ``tf.train.Example`` protobuf (``tensorflow_datasets.proto``; no
+TensorFlow needed) straight into numpy: one flat dict per episode, keyed by the
 feature path (``"steps/observation/image"``, ``"steps/action/world_vector"``,
 ``"success"``, ...). Step features get a leading T; image and text features stay encoded bytes
 (images are decoded later, once per frame).
@@ -21,15 +22,16 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-import struct
 import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import tensorflow_datasets as tfds
-from tensorflow.core.example import example_pb2
 from tensorflow_datasets.core.utils.lazy_imports_utils import array_record_module
+from tensorflow_datasets.proto import tf_example_pb2
+
+from robotics_transformer.data import tfrecord
 
 STEPS = "steps"
 
@@ -129,7 +131,10 @@ def leaf_features(features: tfds.features.FeaturesDict) -> dict[str, LeafFeature
 
 
 class _TFRecordShard:
-  """Random access to the records of one TFRecord file (offsets indexed on first use)."""
+  """Random access to the records of one TFRecord file (offsets indexed on first use).
+
+  Header CRCs are checked when the file is indexed, a record's data CRC when it is read.
+  """
 
   def __init__(self, path: str, num_records: int):
     self.path = path
@@ -142,27 +147,17 @@ class _TFRecordShard:
     with self._lock:
       if self._offsets is None:
         self._fd = os.open(self.path, os.O_RDONLY)
-        size = os.fstat(self._fd).st_size
-        offsets, position = [], 0
-        while position < size:
-          header = os.pread(self._fd, 12, position)
-          if len(header) != 12:
-            raise IOError(f"{self.path}: truncated TFRecord header at byte {position}")
-          (length,) = struct.unpack("<Q", header[:8])
-          offsets.append((position + 12, length))
-          position += 12 + length + 4
-        if position != size or len(offsets) != self._num_records:
-          raise IOError(f"{self.path}: expected {self._num_records} TFRecord records ending at "
-                        f"byte {size}, found {len(offsets)} ending at byte {position}")
+        offsets = tfrecord.index_tfrecord(self._fd, self.path)
+        if len(offsets) != self._num_records:
+          raise IOError(f"{self.path}: expected {self._num_records} TFRecord records "
+                        f"(dataset_info.json), found {len(offsets)}")
         self._offsets = offsets
     return self._offsets
 
   def read(self, index: int) -> bytes:
     offset, length = self._index()[index]
-    data = os.pread(self._fd, length, offset)
-    if len(data) != length:
-      raise IOError(f"{self.path}: truncated record {index}")
-    return data
+    return tfrecord.check_data(os.pread(self._fd, length + tfrecord.FOOTER_BYTES, offset),
+                               length, self.path, index, offset - tfrecord.HEADER_BYTES)
 
 
 class _ArrayRecordShard:
@@ -267,7 +262,7 @@ class EpisodeSource:
     return parse_episode(record, self.leaves, keys, where=self.describe(i))
 
 
-def _feature_values(feature: example_pb2.Feature) -> Any:
+def _feature_values(feature: tf_example_pb2.Feature) -> Any:
   kind = feature.WhichOneof("kind")
   return getattr(feature, kind).value if kind else []
 
@@ -280,7 +275,7 @@ def parse_episode(record: bytes, leaves: Mapping[str, LeafFeature],
   lists of T bytes (per-step) or one bytes value; episode-level tensors are arrays of their
   shape. Raises ValueError naming ``where`` and the key on malformed records.
   """
-  example = example_pb2.Example.FromString(record)
+  example = tf_example_pb2.Example.FromString(record)
   feature_map = example.features.feature
   wanted = list(leaves) if keys is None else list(keys)
   step_paths = [p for p in leaves if leaves[p].per_step]

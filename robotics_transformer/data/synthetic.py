@@ -13,7 +13,6 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
-import tensorflow_datasets as tfds
 from tqdm import tqdm
 
 from robotics_transformer import specs
@@ -130,13 +129,10 @@ def write_unvalidated_dataset(data_dir: str | os.PathLike, name: str,
   """
   folder = os.path.join(os.fspath(data_dir), name, version)
   os.makedirs(folder, exist_ok=True)
-  info = tfds.core.DatasetInfo(
-      builder=tfds.core.DatasetIdentity(name=name, version=tfds.core.Version(version),
-                                        data_dir=folder, module_name=__name__),
-      features=fractal_schema.fractal_features(image_shape))
-  writer = tfds.core.SequentialWriter(info, max_examples_per_shard=max(1, len(episodes)))
-  writer.initialize_splits(["train"])
+  features = fractal_schema.fractal_features(image_shape)
+  serialize = rlds_writer.EpisodeSerializer(features, "jpeg")
   metadata = rlds_writer.default_episode_metadata()
+  records = []
   for steps in episodes:
     num_steps = len(steps["reward"])
     flags = {"is_first": np.arange(num_steps) == 0,
@@ -145,7 +141,11 @@ def write_unvalidated_dataset(data_dir: str | os.PathLike, name: str,
     if isinstance(observation["natural_language_instruction"], str):
       observation["natural_language_instruction"] = [
           observation["natural_language_instruction"]] * num_steps
-    writer.add_examples({"train": [{"steps": {**flags, **steps, "observation": observation},
-                                    **metadata}]})
-  writer.close_all()
+    records.append(serialize({"steps": {**flags, **steps, "observation": observation},
+                              **metadata}))
+  template = rlds_writer.shard_template(folder, name, "train", "tfrecord")
+  rlds_writer.write_shard(os.fspath(template.sharded_filepath(shard_index=0, num_shards=None)),
+                          records, "tfrecord")
+  rlds_writer.write_dataset_info(folder, name, version, features, "tfrecord", "train",
+                                 [len(records)], sum(len(r) for r in records))
   return folder
