@@ -64,3 +64,23 @@ def test_photometric_matches_float64_formula():
   got = image_ops.photometric_augment(frames, brightness, contrast, saturation)
   assert np.abs(got.astype(float) - expected).max() <= 1
   np.testing.assert_array_equal(image_ops.photometric_augment(frames, 0.0, 1.0, 1.0), frames)
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (37, 53, 3), (64, 80, 3)])
+def test_jpeg_encoding_equals_tensorflows(shape):
+  tf = pytest.importorskip("tensorflow", reason="the reference encoder, tf.image.encode_jpeg, "
+                           "needs the 'tf' extra")
+  rng = np.random.default_rng(1)
+  for image in (rng.integers(0, 256, shape, dtype=np.uint8),
+                np.full(shape, 200, np.uint8)):
+    assert image_ops.encode_image(image, "jpeg") == tf.image.encode_jpeg(image).numpy()
+
+
+def test_png_encoding_is_lossless_and_bad_input_is_refused():
+  image = np.random.default_rng(2).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+  np.testing.assert_array_equal(image_ops.decode_image(image_ops.encode_image(image, "png")),
+                                image)
+  with pytest.raises(ValueError, match=r"expected uint8 \[H, W, 3\], got float32 \(5, 7, 3\)"):
+    image_ops.encode_image(image.astype(np.float32), "png")
+  with pytest.raises(ValueError, match="encoding expected 'jpeg' or 'png', got 'gif'"):
+    image_ops.encode_image(image, "gif")
