@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import example_serializer
+from tensorflow_datasets.proto import tf_example_pb2
 
 from robotics_transformer.data import (fractal_schema, image_ops, rlds_writer, sources,
                                        synthetic, tfrecord)
@@ -93,7 +94,12 @@ def test_jpeg_shards_are_byte_identical_to_tensorflow(tmp_path, image_shape):
     got = f.read()
   expected = reference.read_bytes()
   assert len(got) == len(expected)
-  assert got == expected
+  # TFDS's serialize_example writes the Example's feature map in the protobuf runtime's hash
+  # order, which changes between processes; ours is the deterministic (key-sorted) order.
+  canonical = b"".join(
+      tfrecord.frame_record(tf_example_pb2.Example.FromString(r).SerializeToString(
+          deterministic=True)) for r in tfrecord.read_tfrecord(reference))
+  assert got == canonical
 
 
 def test_png_shard_matches_tensorflow_after_decoding(tmp_path):

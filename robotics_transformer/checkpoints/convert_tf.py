@@ -20,7 +20,7 @@ import re
 import ml_collections
 from absl import app, flags
 
-from robotics_transformer import configs
+from robotics_transformer import configs, optional_tf
 from robotics_transformer.checkpoints import policy_format, tf_mapping, variable_mapping
 
 
@@ -44,7 +44,7 @@ def resolve_checkpoint(path: str) -> str:
 
 def checkpoint_shapes(prefix: str) -> tuple[dict[str, tuple], dict[str, str], object]:
   """(name -> shape, name -> dtype name, reader) of the network variables at ``prefix``."""
-  import tensorflow as tf  # pylint: disable=g-import-not-at-top
+  tf = optional_tf.import_tensorflow(f"reading the TF checkpoint {prefix}")
   reader = tf.train.load_checkpoint(prefix)
   shapes = {n: tuple(s) for n, s in reader.get_variable_to_shape_map().items()
             if not tf_mapping.is_ignored(n)}

@@ -44,8 +44,9 @@ re-generated (they are not in ``completed_keys``). One writer per folder at a ti
 No TensorFlow: images are encoded with Pillow (:func:`image_ops.encode_image`), examples
 serialised by TFDS's ``ExampleSerializer`` (its own copy of the ``tf.train.Example`` proto) and
 TFRecord files framed by :mod:`robotics_transformer.data.tfrecord`. The files are the bytes that
-TFDS's encoding and ``tf.io.TFRecordWriter`` write (JPEG images; PNG images are lossless but not
-byte-equal to ``tf.image.encode_png``'s).
+TFDS's encoding and ``tf.io.TFRecordWriter`` write with each example serialised
+deterministically (JPEG images; PNG images are lossless but not byte-equal to
+``tf.image.encode_png``'s), and the same on every run.
 """
 
 from __future__ import annotations
@@ -222,7 +223,10 @@ class EpisodeSerializer:
 
   Images are encoded here with :func:`image_ops.encode_image` and handed to TFDS as bytes, so
   TFDS never needs TensorFlow's image encoders; the rest is TFDS's ``encode_example`` and
-  ``ExampleSerializer``. Does not validate (see :func:`validate_episode_steps`).
+  ``ExampleSerializer``. The proto is serialised deterministically (feature map sorted by key):
+  TFDS's own ``serialize_example`` writes the map in the protobuf runtime's hash order, which
+  changes from process to process, so the same episode would give different bytes on every run.
+  Does not validate (see :func:`validate_episode_steps`).
   """
 
   def __init__(self, features: tfds.features.FeaturesDict, image_encoding: str):
@@ -237,7 +241,8 @@ class EpisodeSerializer:
     observation["image"] = [image_ops.encode_image(frame, self.image_encoding)
                             for frame in np.asarray(observation["image"])]
     example = {**example, "steps": {**steps, "observation": observation}}
-    return self._serializer.serialize_example(self.features.encode_example(example))
+    proto = self._serializer.get_tf_example(self.features.encode_example(example))
+    return proto.SerializeToString(deterministic=True)
 
 
 def shard_template(dataset_dir: str, name: str, split: str,

@@ -57,7 +57,8 @@ class SavedModelEncoder:
     path = os.fspath(path)
     if not os.path.isdir(path):
       raise FileNotFoundError(f"SavedModelEncoder: no SavedModel directory at {path!r}")
-    import tensorflow as tf  # only this optional encoder needs TensorFlow
+    from robotics_transformer import optional_tf  # pylint: disable=g-import-not-at-top
+    tf = optional_tf.import_tensorflow(f"SavedModelEncoder({path!r})")
     self._model = tf.saved_model.load(path)
     self._tf = tf
     self.name = f"savedmodel:{os.path.basename(os.path.normpath(path))}"
