@@ -16,10 +16,12 @@ import subprocess
 import sys
 
 # Modules and distributions of TensorFlow and of the packages only TensorFlow needs here (pip
-# show's Required-by lists only tensorflow-cpu): a venv without the 'tf' extra lacks them too.
-HIDDEN_MODULES = ("tensorflow", "keras", "gast", "astunparse", "pasta", "flatbuffers", "clang")
+# show's Required-by lists only tensorflow-cpu or keras): a venv without the 'tf' extra lacks
+# them too.
+HIDDEN_MODULES = ("tensorflow", "keras", "gast", "astunparse", "pasta", "flatbuffers", "clang",
+                  "namex", "optree")
 HIDDEN_DISTRIBUTIONS = ("tensorflow", "tensorflow-cpu", "keras", "gast", "astunparse",
-                        "google-pasta", "flatbuffers", "libclang")
+                        "google-pasta", "flatbuffers", "libclang", "namex", "optree")
 
 SITECUSTOMIZE = f'''
 import importlib.abc

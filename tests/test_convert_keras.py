@@ -26,7 +26,8 @@ from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
 from robotics_transformer.film_efficientnet.pretrained_efficientnet_encoder import (
     EfficientNetEncoder, load_pretrained_efficientnet)
 
-keras = pytest.importorskip("keras")
+keras = pytest.importorskip(
+    "keras", reason="the reference EfficientNets are Keras's (the 'tf' extra installs Keras)")
 
 TOLERANCE = 1e-3  # max |flax - keras| / max |keras|, at every compared layer
 

@@ -19,8 +19,9 @@ from robotics_transformer import models
 from robotics_transformer.checkpoints import convert_tf, policy_format, variable_mapping
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import IMAGENET_STDDEV_RGB
 
-tf = pytest.importorskip("tensorflow")
-keras = pytest.importorskip("keras")
+tf = pytest.importorskip("tensorflow", reason="reading and writing TF checkpoints needs the 'tf' "
+                         "extra")
+keras = pytest.importorskip("keras", reason="the EfficientNet layer order is Keras's ('tf' extra)")
 
 MANIFESTS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "reference" / "checkpoints"
 PREFIX, SUFFIX = "agent/_actor_network/", "/.ATTRIBUTES/VARIABLE_VALUE"

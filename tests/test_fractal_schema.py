@@ -31,16 +31,16 @@ def test_step_features_match_reference_doc():
   obs = step["observation"]
   assert set(obs.keys()) == {"image", "natural_language_embedding",
                              "natural_language_instruction", *DOC_ROBOT_STATE}
-  assert obs["image"].shape == (256, 320, 3) and obs["image"].dtype == np.uint8
+  assert obs["image"].shape == (256, 320, 3) and obs["image"].np_dtype == np.uint8
   assert obs["natural_language_embedding"].shape == (512,)
   for key, shape in DOC_ROBOT_STATE.items():
-    assert obs[key].shape == shape and obs[key].dtype == np.float32, key
+    assert obs[key].shape == shape and obs[key].np_dtype == np.float32, key
   for key, (shape, dtype) in DOC_ACTIONS.items():
-    assert step["action"][key].shape == shape and step["action"][key].dtype == dtype, key
+    assert step["action"][key].shape == shape and step["action"][key].np_dtype == dtype, key
   assert set(step["action"].keys()) == set(DOC_ACTIONS)
-  assert step["reward"].shape == () and step["reward"].dtype == np.float32
+  assert step["reward"].shape == () and step["reward"].np_dtype == np.float32
   for flag in ("is_first", "is_last", "is_terminal"):
-    assert step[flag].dtype == np.bool_
+    assert step[flag].np_dtype == np.bool_
 
 
 def test_episode_metadata_matches_reference_doc():
@@ -50,7 +50,7 @@ def test_episode_metadata_matches_reference_doc():
   attributes = features["attributes"]
   for key in ("collection_mode", "data_type", "env", "location", "objects_family",
               "task_family"):
-    assert attributes[key].dtype == np.int64
+    assert attributes[key].np_dtype == np.int64
     assert isinstance(attributes[f"{key}_name"], tfds.features.Text)
 
 

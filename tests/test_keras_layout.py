@@ -7,7 +7,8 @@ from robotics_transformer.film_efficientnet import keras_layout
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import IMAGENET_STDDEV_RGB
 from robotics_transformer.film_efficientnet.keras_layout import Layout, Target
 
-keras = pytest.importorskip("keras")
+keras = pytest.importorskip(
+    "keras", reason="the reference layer order is Keras's (the 'tf' extra installs Keras)")
 
 
 def test_layer_order_is_keras_weighted_layer_order():

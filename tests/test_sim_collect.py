@@ -32,6 +32,8 @@ def test_result_and_card(collected):
 
 
 def test_rlds_round_trip(collected):
+  pytest.importorskip("tensorflow", reason="the reference reader, TFDS's as_dataset, needs the "
+                      "'tf' extra")
   out, result = collected
   builder = tfds.builder_from_directory(result.dataset_dir)
   episodes = list(builder.as_dataset(split="train"))

@@ -53,7 +53,15 @@ try:
   hint = ""
 except ImportError as e:
   hint = str(e)
+import tempfile
+from robotics_transformer.sim import embeddings
+try:
+  embeddings.make_encoder("savedmodel:" + tempfile.mkdtemp())
+  savedmodel_error = ""
+except ImportError as e:
+  savedmodel_error = str(e)
 print(json.dumps({"modules": sorted(names), "failed": failed, "hidden": hidden, "hint": hint,
+                  "savedmodel_error": savedmodel_error,
                   "tensorflow_modules": sorted(m for m in sys.modules
                                                if m.split(".")[0] == "tensorflow")}))
 """
@@ -116,6 +124,8 @@ def test_every_module_imports_without_tensorflow(tmp_path):
                "robotics_transformer.sequence_agent.sequence_policy"):
     assert name in result["modules"]
   assert 'pip install -e ".[tf]"' in result["hint"] and "this check" in result["hint"]
+  assert "SavedModelEncoder(" in result["savedmodel_error"]
+  assert 'pip install -e ".[tf]"' in result["savedmodel_error"]
 
 
 @pytest.fixture(scope="module")

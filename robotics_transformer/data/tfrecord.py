@@ -12,9 +12,11 @@ where ``crc32c`` is CRC-32C (Castagnoli, reflected polynomial 0x82F63B78, init a
 0xFFFFFFFF; ``crc32c(b"123456789") == 0xE3069283``) and
 ``masked_crc32c(x) = (((crc >> 15) | (crc << 17)) + 0xA282EAD8) mod 2**32``.
 
-The CRC itself comes from ``google-crc32c`` (hardware CRC32C through its C extension, several
-GB/s; a declared dependency): a table-driven Python CRC runs at about 4 MB/s, which would add
-about a second per full-size (256 x 320 JPEG) episode on every write and read.
+The CRC itself comes from ``google-crc32c`` (a 0.1 MiB declared dependency; hardware CRC-32C
+through its C extension). Measured on this project's 2-core CPU for a 30-step synthetic JPEG
+episode: 64 x 80 (130 kB record) 0.06 ms with it vs 21 ms with a table-driven Python CRC
+(6 MB/s), about the time the episode takes to encode and serialise (20 ms); 256 x 320 (633 kB)
+0.05 ms vs 92 ms (encode and serialise: 38 ms). Reads check every record's CRC too.
 """
 
 from __future__ import annotations
