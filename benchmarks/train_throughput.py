@@ -39,9 +39,8 @@ its windows/s is the end-to-end training rate and the gap to the synthetic row i
 pipeline's cost.
 
 Synthetic rows need jax, flax, optax, numpy and ml_collections only (no TensorFlow,
-tensorboardX, tqdm); ``--data`` needs TensorFlow + tensorflow-datasets (the real pipeline reads
-TFRecords), so a GPU host without TensorFlow measures synthetic batches only (see
-WORKSPACE_NOTES.md).
+tensorboardX, tqdm); ``--data`` also needs tensorflow-datasets (the real pipeline reads its
+dataset folders; TensorFlow is not needed since issue 19).
 """
 
 from __future__ import annotations

@@ -109,3 +109,33 @@ def test_leaf_features_describe_the_schema(data_dir):
   assert (image.kind, image.shape, image.per_step) == ("image", SHAPE, True)
   assert source.leaves["steps/action/terminate_episode"].dtype == np.int32
   assert not source.leaves["attributes/env"].per_step
+
+
+def test_reads_a_dataset_written_by_tfds_itself(tmp_path, episodes):
+  """TFDS's own writer (SequentialWriter: TF image encoders, tf.io.TFRecordWriter) as the
+  reference layout and framing; the reader checks TensorFlow's CRCs on the way."""
+  pytest.importorskip("tensorflow", reason="TFDS's own writer needs the 'tf' extra")
+  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  from robotics_transformer.data import fractal_schema, image_ops, rlds_writer
+  folder = os.path.join(tmp_path, "tfds_written", "1.0.0")
+  os.makedirs(folder)
+  info = tfds.core.DatasetInfo(
+      builder=tfds.core.DatasetIdentity(name="tfds_written", version=tfds.core.Version("1.0.0"),
+                                        data_dir=folder, module_name=__name__),
+      features=fractal_schema.fractal_features(SHAPE, "png"))
+  writer = tfds.core.SequentialWriter(info, max_examples_per_shard=3)
+  writer.initialize_splits(["train"])
+  for steps in episodes:
+    example = {"steps": rlds_writer.validate_episode_steps(steps, SHAPE),
+               **rlds_writer.default_episode_metadata()}
+    writer.add_examples({"train": [example]})
+  writer.close_all()
+  source = sources.EpisodeSource(folder)
+  assert len(source) == len(episodes)
+  for i, expected in enumerate(episodes):
+    raw = source.read(i)
+    for key, value in expected["action"].items():
+      np.testing.assert_array_equal(raw[f"steps/action/{key}"], value)
+    np.testing.assert_array_equal(
+        np.stack([image_ops.decode_image(b) for b in raw["steps/observation/image"]]),
+        expected["observation"]["image"])  # png: lossless

@@ -186,11 +186,12 @@ def test_collect_train_evaluate_without_tensorflow(tmp_path):
        "--config.data.datasets.fractal.train_split=train",
        "--config.data.datasets.fractal.eval_split=train[50%:]",
        "--config.data.batch_size=2", "--config.data.segment_episodes=2",
-       "--config.train.num_train_steps=2", "--config.train.log_every_steps=1",
+       "--config.train.num_train_steps=2", "--config.train.optimizer.warmup_steps=1",
+       "--config.train.log_every_steps=1",
        "--config.train.checkpoint_every_steps=2"], tmp_path, timeout=1800, cwd=REPO)
   assert (workdir / "checkpoints" / "2").exists()
   proc = run_without_tensorflow(
       ["-m", "robotics_transformer.evaluate", f"--checkpoint={workdir}", "--suite=seen",
-       "--episodes=2", "--num-worlds=2", "--max-steps=5", f"--out={evaluation}"],
+       "--episodes=2", "--num-worlds=2", f"--out={evaluation}"],
       tmp_path, timeout=1800, cwd=REPO)
   assert (evaluation / "results.json").exists(), proc.stdout[-2000:]
