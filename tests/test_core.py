@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from robotics_transformer.evaluation import core, stats
+from robotics_transformer.evaluation import agents, core, stats
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
 from robotics_transformer.sim import suites as suites_lib
 from robotics_transformer.sim.env import ClassroomEnv, EnvConfig
@@ -26,23 +26,35 @@ def env():
 def test_evaluate_tiny_policy(env, tiny_config, tiny_variables):
   policy = SequencePolicy(tiny_config, tiny_variables)
   results = core.evaluate_policy(policy, SPEC, episodes=3, rng=jax.random.key(1), env=env,
-                                 max_steps=2, videos=True, progress=False)
-  assert results.agent == "rt1" and results.max_steps == 2
+                                 videos=True, progress=False)
+  # Every episode runs to its own task's limit (pick 35, open drawer 40), none is cut.
+  assert results.agent == "rt1" and results.max_steps == 40
   assert len(results.episodes) == 6          # 3 per level; 2 worlds -> a padded batch each
   assert [e["level"] for e in results.episodes] == ["easy"] * 3 + ["hard"] * 3
   assert {e["skill"] for e in results.episodes[:3]} == {"pick", "open_drawer"}
   for e in results.episodes:
-    assert 1 <= e["length"] <= 2 and e["mode"] in core.FAILURE_MODES
-    assert e["truncated"] or e["mode"] in ("success", "terminated_early", "wrong_object")
+    limit = 35 if e["skill"] == "pick" else 40
+    assert not e["truncated"] and e["mode"] in core.FAILURE_MODES
+    assert 1 <= e["length"] <= limit
+    assert e["length"] == limit or e["mode"] in ("success", "terminated_early", "wrong_object",
+                                                 "not_held", "not_released",
+                                                 "moved_target_instead")
   easy = results.suites["mini"]["levels"]["easy"]
   assert set(easy["skills"]) == {"pick", "open_drawer"}
   assert sum(easy["failure_modes"].values()) == 3
   assert set(results.videos) == {("mini", "pick"), ("mini", "open_drawer")}
   frames = results.videos[("mini", "pick")]
+  first_pick = next(e for e in results.episodes if e["skill"] == "pick")
   assert frames.dtype == np.uint8 and frames.shape[1:] == (32, 40, 3)
-  assert 2 <= frames.shape[0] <= 3           # the steps it saw plus the final state
+  assert frames.shape[0] == first_pick["length"] + 1   # the steps it saw plus the final state
   as_json = results.to_dict()
   assert as_json["suites"]["mini"]["rate"]["episodes"] == 6
+
+
+def test_a_step_cap_below_a_task_limit_is_refused(env):
+  with pytest.raises(ValueError, match=r"max_steps=2 is below .* 40 \(open_drawer"):
+    core.evaluate_policy(agents.random_agent(), SPEC, episodes=3, rng=0, env=env,
+                         max_steps=2, progress=False)
 
 
 def test_balanced_tasks_cycles_skills():

@@ -202,11 +202,13 @@ def _knock_over(c: _Ctx):
   push_dir = jnp.stack([jnp.zeros_like(side), side], -1)
   push_z = c.o0[:, 2] + 0.6 * c.rest
   start = c.o0[:, :2] - push_dir * (c.footprint + 0.05)[:, None]
-  end = c.o0[:, :2] + push_dir * 0.10
-  # Hand y (the fingers' opening axis) along the push, so one closed finger's outer face
-  # leads and the push holds it against its closed stop. With the hand x along the push the
-  # seam between the two pads led, the object wedged them apart and the rising hand carried
-  # it up between them (a scoop, not a knock: issue 26).
+  # Far enough past the centre that the object tips over instead of leaning on the finger.
+  end = c.o0[:, :2] + push_dir * 0.14
+  # Hand y (the fingers' opening axis, the palm's long side) along the push: the palm's end
+  # and one closed finger's outer face lead, and the push holds that finger on its closed
+  # stop. With the hand x along the push the seam between the two pads led, the object
+  # wedged them apart and the rising hand carried it up between them (a scoop, not a knock:
+  # issue 26).
   yaw = c.base_yaw + geometry.nearest_half_turn(-c.base_yaw)
   return [
       _phase(MOVE, _xyz(start, jnp.maximum(c.start_z, push_z + 0.12)), yaw, 0, 1.0),
