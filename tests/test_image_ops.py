@@ -66,20 +66,37 @@ def test_photometric_matches_float64_formula():
   np.testing.assert_array_equal(image_ops.photometric_augment(frames, 0.0, 1.0, 1.0), frames)
 
 
-@pytest.mark.parametrize("shape", [(1, 1, 3), (37, 53, 3), (64, 80, 3)])
-def test_jpeg_encoding_equals_tensorflows(shape):
-  tf = pytest.importorskip("tensorflow", reason="the reference encoder, tf.image.encode_jpeg, "
-                           "needs the 'tf' extra")
+SHAPES = [(1, 1, 3), (1, 9, 3), (9, 1, 3), (37, 53, 3), (64, 80, 3), (130, 170, 3)]
+
+
+def _images(shape):
+  """Noise, a smooth gradient, a flat image and a few levels: every row filter gets used."""
   rng = np.random.default_rng(1)
-  for image in (rng.integers(0, 256, shape, dtype=np.uint8),
-                np.full(shape, 200, np.uint8)):
-    assert image_ops.encode_image(image, "jpeg") == tf.image.encode_jpeg(image).numpy()
+  return [rng.integers(0, 256, shape, dtype=np.uint8),
+          np.clip(np.cumsum(rng.normal(0, 3, shape), axis=1) + 128, 0, 255).astype(np.uint8),
+          np.full(shape, 200, np.uint8),
+          (rng.integers(0, 4, shape) * 60).astype(np.uint8)]
 
 
-def test_png_encoding_is_lossless_and_bad_input_is_refused():
-  image = np.random.default_rng(2).integers(0, 256, (5, 7, 3), dtype=np.uint8)
-  np.testing.assert_array_equal(image_ops.decode_image(image_ops.encode_image(image, "png")),
-                                image)
+@pytest.mark.parametrize("encoding", ["jpeg", "png"])
+@pytest.mark.parametrize("shape", SHAPES)
+def test_encoding_equals_tensorflows(shape, encoding):
+  tf = pytest.importorskip("tensorflow", reason="the reference encoders, tf.image.encode_jpeg "
+                           "and encode_png, need the 'tf' extra")
+  encode = {"jpeg": tf.image.encode_jpeg, "png": tf.image.encode_png}[encoding]
+  for image in _images(shape):
+    assert image_ops.encode_image(image, encoding) == encode(image).numpy()
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_png_encoding_is_lossless(shape):
+  for image in _images(shape):
+    np.testing.assert_array_equal(image_ops.decode_image(image_ops.encode_image(image, "png")),
+                                  image)
+
+
+def test_bad_input_to_encode_is_refused():
+  image = np.zeros((5, 7, 3), np.uint8)
   with pytest.raises(ValueError, match=r"expected uint8 \[H, W, 3\], got float32 \(5, 7, 3\)"):
     image_ops.encode_image(image.astype(np.float32), "png")
   with pytest.raises(ValueError, match="encoding expected 'jpeg' or 'png', got 'gif'"):

@@ -78,17 +78,20 @@ def _tf_reference_shard(path, episodes, metadata, image_shape, image_encoding):
       file_writer.write(serializer.serialize_example(features.encode_example(example)))
 
 
-@pytest.mark.parametrize("image_shape", [(64, 80, 3), (37, 53, 3), (256, 320, 3)])
-def test_jpeg_shards_are_byte_identical_to_tensorflow(tmp_path, image_shape):
+@pytest.mark.parametrize("image_shape, image_encoding", [
+    ((64, 80, 3), "jpeg"), ((37, 53, 3), "jpeg"), ((256, 320, 3), "jpeg"),
+    ((64, 80, 3), "png"), ((37, 53, 3), "png")])
+def test_shards_are_byte_identical_to_tensorflows(tmp_path, image_shape, image_encoding):
   episodes = [synthetic.synthetic_episode(np.random.default_rng(n), n, image_shape)
               for n in (1, 4, 2)]
   meta = {"aspects": {"success": True}, "attributes": {"env": 3, "env_name": "kitchen"}}
   with rlds_writer.FractalRLDSWriter(tmp_path / "new", "toy", image_shape=image_shape,
-                                     episodes_per_shard=3) as writer:
+                                     episodes_per_shard=3,
+                                     image_encoding=image_encoding) as writer:
     for episode in episodes:
       writer.add_episode(episode, episode_metadata=meta)
   reference = tmp_path / "reference.tfrecord"
-  _tf_reference_shard(reference, episodes, meta, image_shape, "jpeg")
+  _tf_reference_shard(reference, episodes, meta, image_shape, image_encoding)
   written = os.path.join(writer.dataset_dir, "toy-train.tfrecord-00000")
   with open(written, "rb") as f:
     got = f.read()
@@ -100,28 +103,6 @@ def test_jpeg_shards_are_byte_identical_to_tensorflow(tmp_path, image_shape):
       tfrecord.frame_record(tf_example_pb2.Example.FromString(r).SerializeToString(
           deterministic=True)) for r in tfrecord.read_tfrecord(reference))
   assert got == canonical
-
-
-def test_png_shard_matches_tensorflow_after_decoding(tmp_path):
-  """PNG bytes differ from libpng's (TF's); everything else is equal, pixels are lossless."""
-  episode = _episode(3)
-  with rlds_writer.FractalRLDSWriter(tmp_path / "new", "toy", image_shape=SHAPE,
-                                     image_encoding="png") as writer:
-    writer.add_episode(episode)
-  reference = tmp_path / "reference.tfrecord"
-  _tf_reference_shard(reference, [episode], None, SHAPE, "png")
-  leaves = sources.EpisodeSource(writer.dataset_dir).leaves
-  (ours,) = tfrecord.read_tfrecord(os.path.join(writer.dataset_dir, "toy-train.tfrecord-00000"))
-  (theirs,) = tfrecord.read_tfrecord(reference)
-  ours, theirs = sources.parse_episode(ours, leaves), sources.parse_episode(theirs, leaves)
-  for key in leaves:
-    if key == "steps/observation/image":
-      for parsed in (ours, theirs):
-        np.testing.assert_array_equal(
-            np.stack([image_ops.decode_image(b) for b in parsed[key]]),
-            episode["observation"]["image"])
-    else:
-      np.testing.assert_array_equal(np.asarray(ours[key]), np.asarray(theirs[key]), err_msg=key)
 
 
 def test_array_record_round_trip(tmp_path):

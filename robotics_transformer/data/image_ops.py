@@ -1,8 +1,9 @@
 """Per-frame image operations of the input pipeline (numpy / Pillow; Pillow releases the GIL).
 
 * :func:`decode_image`: JPEG/PNG bytes -> uint8 [H, W, 3].
-* :func:`encode_image`: uint8 [H, W, 3] -> JPEG/PNG bytes, as the RLDS writer stores them (JPEG
-  byte-identical to ``tf.image.encode_jpeg`` with its defaults, which TFDS uses).
+* :func:`encode_image`: uint8 [H, W, 3] -> JPEG/PNG bytes, as the RLDS writer stores them
+  (byte-identical to ``tf.image.encode_jpeg`` / ``tf.image.encode_png`` with their defaults,
+  which TFDS uses).
 * :func:`resize_image`: to the model's input size (Pillow bilinear, which low-pass filters when
   shrinking); done once per frame, before windowing.
 * :func:`pad_then_crop`: the original's training augmentation (``convert_dtype_and_crop_images``
@@ -21,6 +22,8 @@ import io
 
 import numpy as np
 from PIL import Image
+
+from robotics_transformer.data import png_encoder
 
 
 def decode_image(data: bytes, expected_shape: tuple[int | None, ...] | None = None,
@@ -42,25 +45,24 @@ def decode_image(data: bytes, expected_shape: tuple[int | None, ...] | None = No
 # dots per inch, baseline, standard Huffman tables): what tfds.features.Image writes with TF.
 _JPEG_OPTIONS = {"quality": 95, "subsampling": 2, "dpi": (300, 300), "optimize": False,
                  "progressive": False}
-# tf.image.encode_png's default compression (-1) is zlib's default level, 6.
-_PNG_OPTIONS = {"compress_level": 6}
 
 
 def encode_image(image: np.ndarray, encoding: str) -> bytes:
-  """Encodes uint8 [H, W, 3] as ``encoding`` ("jpeg" or "png") with Pillow.
+  """Encodes uint8 [H, W, 3] as ``encoding`` ("jpeg" or "png").
 
-  JPEG bytes equal ``tf.image.encode_jpeg(image)`` (both use libjpeg-turbo with the options
-  above). PNG is lossless, but its bytes differ from ``tf.image.encode_png``'s (libpng chooses
-  row filters and zlib parameters differently from Pillow).
+  JPEG: Pillow with the options above; the bytes equal ``tf.image.encode_jpeg(image)`` (both
+  are libjpeg-turbo). PNG: :func:`png_encoder.encode_png`, whose bytes equal
+  ``tf.image.encode_png(image)`` (libpng's filter choice and zlib settings, reproduced).
   """
   image = np.asarray(image)
   if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
     raise ValueError(f"encode_image: expected uint8 [H, W, 3], got {image.dtype} {image.shape}")
-  options = {"jpeg": _JPEG_OPTIONS, "png": _PNG_OPTIONS}.get(encoding)
-  if options is None:
+  if encoding == "png":
+    return png_encoder.encode_png(image)
+  if encoding != "jpeg":
     raise ValueError(f"encode_image: encoding expected 'jpeg' or 'png', got {encoding!r}")
   buffer = io.BytesIO()
-  Image.fromarray(image).save(buffer, format=encoding.upper(), **options)
+  Image.fromarray(image).save(buffer, format="JPEG", **_JPEG_OPTIONS)
   return buffer.getvalue()
 
 

@@ -44,9 +44,8 @@ re-generated (they are not in ``completed_keys``). One writer per folder at a ti
 No TensorFlow: images are encoded with Pillow (:func:`image_ops.encode_image`), examples
 serialised by TFDS's ``ExampleSerializer`` (its own copy of the ``tf.train.Example`` proto) and
 TFRecord files framed by :mod:`robotics_transformer.data.tfrecord`. The files are the bytes that
-TFDS's encoding and ``tf.io.TFRecordWriter`` write with each example serialised
-deterministically (JPEG images; PNG images are lossless but not byte-equal to
-``tf.image.encode_png``'s), and the same on every run.
+TFDS's encoding (JPEG and PNG images) and ``tf.io.TFRecordWriter`` write, with each example
+serialised deterministically, so the same on every run.
 """
 
 from __future__ import annotations
