@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hide_tensorflow import env_without_tensorflow
 
 from robotics_transformer.film_efficientnet import convert_keras
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
@@ -112,9 +113,11 @@ def b0_plain(tmp_path_factory):
 def test_b0_without_rescaling_via_cli(b0_plain, tmp_path):
   model, path = b0_plain
   out = tmp_path / "converted"
+  # The converter runs with TensorFlow hidden: it reads the .h5 with h5py only (issue 19).
   result = subprocess.run([sys.executable, "-m", "robotics_transformer.film_efficientnet."
                            "convert_keras", "--h5", str(path), "--out", str(out)],
-                          capture_output=True, text=True, check=False)
+                          capture_output=True, text=True, check=False,
+                          env=env_without_tensorflow(tmp_path))
   assert result.returncode == 0, result.stderr[-3000:]
   assert "B0 (stem rescaling folded: False)" in result.stdout
   variables = convert_keras.load_converted(str(out))
