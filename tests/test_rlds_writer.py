@@ -13,8 +13,7 @@ import tensorflow_datasets as tfds
 from tensorflow_datasets.core import example_serializer
 from tensorflow_datasets.proto import tf_example_pb2
 
-from robotics_transformer.data import (fractal_schema, image_ops, rlds_writer, sources,
-                                       synthetic, tfrecord)
+from robotics_transformer.data import fractal_schema, rlds_writer, sources, synthetic, tfrecord
 
 SHAPE = (8, 10, 3)
 NEEDS_TF = "the reference reader/writer (TFDS with TensorFlow) needs the 'tf' extra"

@@ -4,8 +4,8 @@ Subprocesses run with TensorFlow made unimportable (``hide_tensorflow``): every 
 package imports without loading TensorFlow; a small RLDS dataset is written (TFRecord and
 ArrayRecord), read back and batched by the training pipeline. The files it writes are compared
 with the same dataset written here, and read by plain TFDS with TensorFlow when TensorFlow is
-installed. The training loop's metric writer (tensorboardX) writes its event file. The slow test runs
-collect -> train -> evaluate through the CLIs.
+installed. The training loop's metric writer (tensorboardX) writes its event file. The slow test
+runs collect -> train -> evaluate through the CLIs (282 s on the 2-core CPU).
 """
 
 import json
