@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sim_testing
-from robotics_transformer.sim import robot
+from robotics_transformer.sim import objects, robot
 from robotics_transformer.sim.env import EnvConfig
 
 
@@ -74,11 +74,29 @@ def test_terminate_freezes_the_world(env, start):
   assert np.asarray(state.done).tolist() == [True, False]
   assert np.asarray(state.terminated).tolist() == [True, False]
   assert np.asarray(state.step).tolist() == [0, 1]
-  np.testing.assert_array_equal(state.data.qpos[0], start.data.qpos[0])
+  # The terminate action moved nothing: the world settled with its controls held (the hand
+  # stays where it was) ...
+  np.testing.assert_allclose(_tcp(env, state)[0], _tcp(env, start)[0], atol=2e-3)
+  # ... and then stays frozen.
   later = env.step(state, robot.zero_action(2))
-  np.testing.assert_array_equal(later.data.qpos[0], start.data.qpos[0])
+  np.testing.assert_array_equal(later.data.qpos[0], state.data.qpos[0])
   # Picking was not done, so the terminated pick episode failed.
   assert not bool(later.success[0])
+
+
+def test_a_terminated_world_settles_before_it_is_judged(env, start):
+  # Lift the coke can 3 cm into the air, then terminate at once: the can must have landed
+  # (back at its resting height, nearly still) in the state the episode is judged on.
+  coke = objects.object_index("coke can")
+  adr = env.index.object_qpos_adr[coke] + 2
+  raised = start.replace(data=start.data.replace(qpos=start.data.qpos.at[:, adr].add(0.03)))
+  action = robot.zero_action(2)
+  action["terminate_episode"] = jnp.asarray([[1, 0, 0], [1, 0, 0]], jnp.int32)
+  state = env.step(raised, action)
+  view = env.privileged(state)
+  rest_z = np.asarray(env.privileged(start).object_pos[0, coke, 2])
+  assert abs(float(view.object_pos[0, coke, 2]) - rest_z) < 3e-3
+  assert float(np.linalg.norm(view.object_vel[0, coke])) < 0.05
 
 
 @pytest.mark.parametrize("change, error, message", [

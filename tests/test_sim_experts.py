@@ -2,14 +2,17 @@
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 import sim_testing
 from robotics_transformer import specs
+from robotics_transformer.sim import objects
 from robotics_transformer.sim.experts import ScriptedExpert
+from robotics_transformer.sim.privileged import GRIPPER_PARTS
 from robotics_transformer.sim.rollout import rollout
-from robotics_transformer.sim.tasks import STEP_LIMITS
+from robotics_transformer.sim.tasks import STEP_LIMITS, Skill
 
 
 def _run(seed):
@@ -55,6 +58,32 @@ def test_actions_are_in_spec_and_end_with_terminate(episode):
     assert (one_hot[:-1] == [0, 1, 0]).all()
   # The experts do not drive the base.
   assert np.all(traj["action"]["base_displacement_vector"] == 0)
+
+
+def test_every_episode_ends_released_or_held_as_its_skill_needs(episode):
+  # The judged (settled) final state: the picked bag squeezed between both finger pads,
+  # every placed / knocked object let go of; and the contacts read from the MuJoCo Warp
+  # buffer agree with MuJoCo's own collision pass (CPU) on the final positions.
+  env, final, _ = episode
+  view = jax.tree.map(np.asarray, env.privileged(final))
+  data = mujoco.MjData(env.mj_model)
+  parts = [mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, n)
+           for n in GRIPPER_PARTS]
+  for w, task in enumerate(env.tasks):
+    touched = {(o, k) for o, k in zip(*np.nonzero(view.gripper_touch[w]))}
+    data.qpos[:] = np.asarray(final.data.qpos[w])
+    mujoco.mj_forward(env.mj_model, data)
+    reference = set()
+    for c in data.contact[:data.ncon]:
+      for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+        if b in parts and env.geoms.geom_object[a] >= 0 and c.dist <= 1e-3:
+          reference.add((int(env.geoms.geom_object[a]), parts.index(b)))
+    assert touched == reference, (task.instruction, touched, reference)
+    if task.skill is Skill.PICK:
+      assert {(objects.object_index(task.object), 0), (objects.object_index(task.object), 1)
+              } <= touched
+    else:
+      assert not touched, task.instruction
 
 
 def test_episode_noise_is_drawn_per_world():
