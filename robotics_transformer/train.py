@@ -1,8 +1,9 @@
 """Train RT-1: ``python -m robotics_transformer.train [--config=...] [--workdir=...]``.
 
-With no flags: the ``tiny`` model on the embedded demo set (generated and cached on first
-use), about 15 minutes on a 2-core CPU; then a simulated evaluation (when the evaluation
-package is installed), a success table and where the logs, checkpoints and video are.
+With no flags: the ``tiny`` model on the embedded demo set (16 scripted "close the drawer"
+demos, generated and cached on first use); then a simulated evaluation of the same skill from
+new initial states, a success table and where the logs, checkpoints and videos are. The
+README states the measured time and result on a 2-core CPU.
 
 Examples::
 
@@ -59,6 +60,9 @@ def report(result: TrainResult) -> str:
     lines += ["simulated evaluation:", format_table(result.sim_result)]
     if result.sim_result.video_path:
       lines.append(f"rollout video: {result.sim_result.video_path}")
+    if result.sim_result.overall < 0.5:
+      lines.append("to get further: more demos and steps, e.g. --config.demo_data.num_episodes="
+                   "64 --config.train.num_train_steps=4000 (docs/training.md)")
   else:
     lines.append("simulated evaluation: off (--config.sim_eval.enabled=False)")
   lines += [f"logs (TensorBoard + metrics.jsonl): {result.log_dir}",

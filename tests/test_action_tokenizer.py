@@ -196,3 +196,50 @@ def test_bin_centre_round_trip_has_no_mean_drift():
 def test_unknown_float_decoding_is_refused():
   with pytest.raises(ValueError, match="float_decoding"):
     RT1ActionTokenizer(specs.rt1_action_spec(), VOCAB, float_decoding="centre")
+
+
+# --- closed loop: expert actions replayed through the tokenizer ---------------------------
+
+@pytest.mark.slow
+def test_replay_through_the_tokenizer_succeeds_as_often_as_the_raw_replay():
+  """One expert episode per skill, then the same reset states driven open loop by the
+  recorded actions: raw, and tokenized then detokenized under each float decoding. Bin
+  centres must lose no episode the raw replay keeps; the lower edge drifts (-0.0039 per step
+  of world_vector, -0.0062 rad of rotation) and loses some."""
+  import jax
+  from sim_testing import skill_env
+  from robotics_transformer.sim.experts import ScriptedExpert
+  from robotics_transformer.sim.rollout import rollout
+  from robotics_transformer.sim.tasks import STEP_LIMITS
+
+  env = skill_env()
+  n = env.num_worlds
+  steps = max(STEP_LIMITS.values())
+  expert = ScriptedExpert(env)
+  task_ids = np.arange(n, dtype=np.int32)
+
+  @jax.jit
+  def record(key):
+    start = env.reset(key, task_ids)
+    final, _, trajectory = rollout(env, expert.act, expert.init(start, key), start, key, steps,
+                                   record_images=False)
+    return final.success, trajectory["action"]
+
+  @jax.jit
+  def replay(key, recorded):
+    start = env.reset(key, task_ids)
+    act = lambda t, s, r: (jax.tree_util.tree_map(lambda a: a[t], recorded), t + 1)  # noqa: E731
+    final, _, _ = rollout(env, act, 0, start, key, steps, record_images=False)
+    return final.success
+
+  key = jax.random.key(21)
+  expert_success, actions = jax.device_get(record(key))
+  successes = {"raw": replay(key, actions)}
+  for rule in ("bin_centre", "bin_lower_edge"):
+    tok = RT1ActionTokenizer(specs.rt1_action_spec(), VOCAB, specs.RT1_ACTION_ORDER,
+                             float_decoding=rule)
+    successes[rule] = replay(key, tok.detokenize(tok.tokenize(actions)))
+  counts = {k: int(np.sum(v)) for k, v in successes.items()}
+  print("replay successes of", n, "episodes:", counts, "expert:", int(expert_success.sum()))
+  assert counts["raw"] >= n - 1
+  assert counts["bin_centre"] >= counts["raw"]

@@ -73,6 +73,12 @@ def test_resolve_suites():
   assert list(core.resolve_suites("distractors")["distractors"]) == ["easy", "medium", "hard"]
   with pytest.raises(ValueError, match="unknown suite"):
     core.resolve_suites("nope")
+  # A skill label or instructions: one level of those tasks.
+  drawers = core.resolve_suites("close_drawer")["close_drawer"]["all"]
+  assert sorted(t.object for t in drawers) == ["bottom", "middle", "top"]
+  two = core.resolve_suites("pick coke can;open the top drawer")
+  assert [t.instruction for t in two["pick coke can;open the top drawer"]["all"]] == [
+      "pick coke can", "open the top drawer"]
 
 
 def test_summarize_against_hand_counts():

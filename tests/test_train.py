@@ -36,6 +36,7 @@ def test_report_lists_success_table_and_paths():
   assert pick.split() == ["pick", "4", "50.0%"]
   overall = next(line for line in lines if line.startswith("all"))
   assert overall.split() == ["all", "6", "33.3%"]  # 2 of 6 episodes
+  assert "to get further" in text                   # under 50%: how to train more
   off = train.report(TrainResult(1, {}, None, None, "/w", "/w/logs", "/w/c", None))
   assert "simulated evaluation: off" in off and "nan" in off  # no metrics logged
 
@@ -48,7 +49,7 @@ def test_cli_tiny_run_and_resume(tmp_path):
             "--no_progress", "--config.sim_eval.enabled=False",
             "--config.data.batch_size=2", "--config.train.log_every_steps=1",
             "--config.train.checkpoint_every_steps=2", "--config.demo_data.num_episodes=4",
-            "--config.demo_data.source=synthetic",
+            "--config.demo_data.source=synthetic", "--config.train.optimizer.schedule=constant",
             f"--config.demo_data.cache_dir={tmp_path / 'demo'}",
             f"--config.train.compilation_cache_dir={tmp_path / 'jax_cache'}"]
   for steps in (2, 3):

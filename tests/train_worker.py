@@ -26,6 +26,7 @@ def worker_config(dataset: str, steps: int, checkpoint_every: int = 2):
   config.data.num_workers = 1
   config.data.segment_episodes = 4
   config.train.num_train_steps = steps
+  config.train.optimizer.schedule = "constant"  # runs of a few steps: no warmup
   config.train.log_every_steps = 1
   config.train.checkpoint_every_steps = checkpoint_every
   config.train.eval_every_steps = 0

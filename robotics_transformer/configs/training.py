@@ -35,7 +35,9 @@ step; the final step is always evaluated when enabled), ``suite`` (evaluation su
 ``demo_data``: ``enabled`` (replace ``data.datasets`` by the demo set), ``source`` ("sim":
 scripted-expert demos of ``sim_eval.suite`` in the simulator; "synthetic": fractal-schema
 synthetic episodes), ``cache_dir``, ``num_episodes``, ``num_worlds`` (sim worlds collected in
-parallel), ``seed``, ``steps_per_episode`` (synthetic), ``train_split`` / ``eval_split``.
+parallel), ``seed``, ``labels`` ("intended": the expert's world_vector before its per-step
+noise, "executed": the noisy command; ``sim.collect``), ``steps_per_episode`` (synthetic),
+``train_split`` / ``eval_split``.
 """
 
 from __future__ import annotations
@@ -134,19 +136,28 @@ def get_config(arg: str = "tiny") -> ml_collections.ConfigDict:
   })
   config.demo_data = ml_collections.ConfigDict({
       "enabled": False, "source": "sim", "cache_dir": os.path.join(_CACHE, "demo_data"),
-      "num_episodes": 64, "num_worlds": 8, "seed": 0, "steps_per_episode": 30,
+      "num_episodes": 64, "num_worlds": 8, "seed": 0, "labels": "intended",
+      "steps_per_episode": 30,
       "train_split": "train[:90%]", "eval_split": "train[90%:]",
   })
   if model == "tiny":
-    # The embedded default: about 15 minutes on a 2-core CPU (WORKSPACE_NOTES.md).
+    # The embedded default (README, "The two commands"): one short skill, trained on the
+    # tasks it is evaluated on, small enough for a 2-core CPU. The in-network pad-then-crop
+    # shifts 64 x 80 frames by up to 5 rows and 12 columns, which hides the positions a
+    # policy of 16 demos has to read (docs/training.md: with it the one-episode overfit test
+    # needs ~2x the steps); off here, on for the larger configs.
+    config.model.crop_images = False
+    config.sim_eval.suite = "close_drawer"
     config.demo_data.enabled = True
-    config.demo_data.num_episodes = 8
-    config.data.batch_size = 4
+    config.demo_data.num_episodes = 16
+    config.data.batch_size = 8
     config.data.num_workers = 2
-    config.data.segment_episodes = 8
-    config.train.num_train_steps = 150
-    config.train.log_every_steps = 10
-    config.train.checkpoint_every_steps = 50
+    config.data.segment_episodes = 16
+    config.train.num_train_steps = 1200
+    config.train.optimizer.learning_rate = 1e-3
+    config.train.optimizer.warmup_steps = 50
+    config.train.log_every_steps = 50
+    config.train.checkpoint_every_steps = 400
     config.train.eval_every_steps = 0
     config.sim_eval.every_steps = 0
     config.sim_eval.episodes = 8

@@ -44,10 +44,22 @@ def purpose_key(key: jax.Array, purpose: str) -> jax.Array:
 
 
 def resolve_suites(names: str | Sequence[str]) -> dict[str, dict[str, list[Task]]]:
-  """``"all"``, one suite name or several -> suite -> level -> tasks (``sim.suites``)."""
+  """``"all"``, one suite name or several -> suite -> level -> tasks (``sim.suites``). A name
+  that is no suite is a task spec of ``sim.suites.parse_tasks`` (a skill label such as
+  ``close_drawer``, or instructions separated by ';'), evaluated as one level "all"."""
   if isinstance(names, str):
     names = list(suites_lib.SUITES) if names == "all" else [names]
-  return {name: suites_lib.suite(name) for name in names}
+  resolved = {}
+  for name in names:
+    if name in suites_lib.SUITES:
+      resolved[name] = suites_lib.suite(name)
+      continue
+    try:
+      resolved[name] = {"all": suites_lib.parse_tasks(name)}
+    except ValueError as e:
+      raise ValueError(f"unknown suite {name!r} (suites: {', '.join(suites_lib.SUITES)}, "
+                       f"'all', a skill or instructions separated by ';'): {e}") from None
+  return resolved
 
 
 def balanced_tasks(tasks: Sequence[Task], episodes: int, rng: np.random.Generator

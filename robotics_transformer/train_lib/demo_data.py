@@ -2,14 +2,15 @@
 
 ``with_demo_dataset(config)`` makes the dataset if absent (progress bar; resumable, so an
 interrupted generation continues) and returns a copy of ``config`` whose ``data.datasets`` is
-just it. The cache folder name carries a fingerprint of the generation settings, so changing
+just it, holding out the paper's unseen instructions (``data.config.with_classroom_holdout``). The cache folder name carries a fingerprint of the generation settings, so changing
 them makes a new dataset instead of reusing a different one.
 
 Sources (``config.demo_data.source``):
 
 - ``"sim"``: scripted-expert demonstrations of the simulator's ``sim_eval.suite`` tasks at the
-  model's image size (``robotics_transformer.sim.collect.collect_demos``), with the
-  instruction embeddings the simulated evaluation uses;
+  model's image size (``robotics_transformer.sim.collect.collect_demos``, ``world_vector``
+  labelled as ``demo_data.labels``), with the instruction embeddings the simulated evaluation
+  uses;
 - ``"synthetic"``: synthetic episodes in the fractal schema
   (``robotics_transformer.data.synthetic``; seconds to make, nothing to learn for the
   simulator; used by tests).
@@ -26,7 +27,7 @@ import ml_collections
 
 from robotics_transformer.data import config as data_config
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: sim demos labelled by demo_data.labels
 COMPLETE_MARKER = "complete.json"  # written after the last episode
 SOURCES = ("sim", "synthetic")
 SYNTHETIC_INSTRUCTIONS = ("pick coke can", "move apple near sponge", "open top drawer")
@@ -38,7 +39,7 @@ def demo_dataset_name(config: ml_collections.ConfigDict) -> str:
               "height": config.data.image_height, "width": config.data.image_width}
   if demo.source == "sim":
     settings.update(tasks=config.sim_eval.suite, encoder=config.sim_eval.encoder,
-                    seed=demo.seed, num_worlds=demo.num_worlds)
+                    seed=demo.seed, num_worlds=demo.num_worlds, labels=demo.labels)
   else:
     settings.update(steps=demo.steps_per_episode, instructions=SYNTHETIC_INSTRUCTIONS)
   digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
@@ -53,7 +54,7 @@ def _generate(config: ml_collections.ConfigDict, out_dir: str) -> str:
     result = collect.collect_demos(
         out_dir, collect.parse_tasks(config.sim_eval.suite), demo.num_episodes,
         num_worlds=demo.num_worlds, height=height, width=width, seed=demo.seed,
-        encoder=config.sim_eval.encoder, progress=True)
+        encoder=config.sim_eval.encoder, labels=demo.labels, progress=True)
     return result.dataset_dir
   if demo.source == "synthetic":
     from robotics_transformer.data import synthetic  # pylint: disable=g-import-not-at-top
@@ -81,4 +82,7 @@ def with_demo_dataset(config: ml_collections.ConfigDict) -> ml_collections.Confi
   config.data.datasets = ml_collections.ConfigDict({
       "demo": data_config.dataset_config(folder, train_split=config.demo_data.train_split,
                                          eval_split=config.demo_data.eval_split)})
+  # Classroom demos: the paper's unseen instructions never reach a training batch.
+  with config.unlocked():
+    config.data = data_config.with_classroom_holdout(config.data)
   return config
