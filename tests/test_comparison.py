@@ -123,6 +123,7 @@ def test_offline_metrics_weights_real_frames_of_non_final_windows(tmp_path):
   datasets = {"toy": data_config.dataset_config(folder, eval_split="train")}
   config = comparison.training_config("rt1", scale, datasets)
   config.data.num_workers = 1
+  config.data.mask_last_step = True   # the original's mask: windows ending on is_last weigh 0
   policy = SimpleNamespace(network=_SignNetwork(), variables={"params": {}, "batch_stats": {}})
   got = comparison.offline_metrics(policy, config, datasets)
   # Reference: windows of 6 frames end at every step but the last; frames before the episode

@@ -72,10 +72,13 @@ def test_continuous_inference_equals_training_call():
   assert "action_logits" not in out and out["action_loss"].shape == (2, FRAMES)
   assert out["action_mean"].shape == (2, FRAMES, 3)
   steps, state = _run_episode(network, variables, infer, obs)
+  # Random weights give means of magnitude ~100, where float32 steps are ~1e-5: the two
+  # programs (one frame vs six) may round differently by an ulp or two.
   for t, (step_actions, aux) in enumerate(steps):
-    np.testing.assert_allclose(aux["action_mean"], out["action_mean"][:, t], atol=1e-5)
+    np.testing.assert_allclose(aux["action_mean"], out["action_mean"][:, t], atol=1e-5,
+                               rtol=1e-6)
   np.testing.assert_allclose(step_actions["world_vector"], out["actions"]["world_vector"],
-                             atol=1e-5)
+                             atol=1e-5, rtol=1e-6)
   np.testing.assert_array_equal(state["action_tokens"][:, -1], aux["action_tokens"])
   np.testing.assert_array_equal(out["predicted_tokens"][:, -1],
                                 network.action_tokenizer.tokenize(out["actions"]))
