@@ -147,11 +147,8 @@ def training_config(row: str, base: str = "tiny", pretrained_efficientnet: str =
   config = training.get_config(base)
   model = get_config(row, base)
   config.name = model.name
-  recipe = {k: config.model[k] for k in training.TRAINING_MODEL_FIELDS}
   config.model = model.model
-  for key, value in recipe.items():
-    if key in config.model:   # the row's network has the field (BC-Z has neither)
-      config.model[key] = value
+  training.set_model_recipe(config.model, "project")   # BC-Z's network has neither field
   config.data.time_sequence_length = model.model.time_sequence_length
   config.train.pretrained_efficientnet = (pretrained_efficientnet if row in PRETRAINED_ROWS
                                           else "")

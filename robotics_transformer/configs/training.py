@@ -52,10 +52,22 @@ _CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.ca
                       "robotics_transformer")
 
 
-# Model fields that belong to the training recipe rather than the architecture: the model
-# configs keep the released values, the training configs set this project's (get_config).
-TRAINING_MODEL_FIELDS = ("float_decoding", "batch_norm_momentum")
+# Model fields that belong to the training recipe rather than the architecture, with this
+# project's values: bin-centre decoding (no half-bin drift in closed loop) and a BatchNorm decay
+# whose moving statistics catch up within ~50 steps (0.99 keeps 30% of the initial statistics
+# after 120 steps). The model configs keep the released values (``rt1.model_config``).
+PROJECT_MODEL_FIELDS = {"float_decoding": "bin_centre", "batch_norm_momentum": 0.9}
 RECIPES = ("project", "original")
+
+
+def set_model_recipe(model: ml_collections.ConfigDict, recipe: str) -> None:
+  """Sets ``PROJECT_MODEL_FIELDS`` of ``model`` (in place) to the ``recipe``'s values ("project",
+  or "original": the released model's); fields the model's network lacks are left out."""
+  values = PROJECT_MODEL_FIELDS if recipe == "project" else {
+      k: configs.get_config("rt1").model[k] for k in PROJECT_MODEL_FIELDS}
+  for key, value in values.items():
+    if key in model:
+      model[key] = value
 
 
 def optimizer_config() -> ml_collections.ConfigDict:
@@ -101,9 +113,7 @@ def original_recipe(config: ml_collections.ConfigDict) -> ml_collections.ConfigD
   config.train.optimizer.update(original_optimizer_config())
   config.train.loss_normalization = "original"
   config.data.mask_last_step = True
-  for key, value in (("float_decoding", "bin_lower_edge"), ("batch_norm_momentum", 0.99)):
-    if key in config.model:
-      config.model[key] = value
+  set_model_recipe(config.model, "original")
   return config
 
 
@@ -119,11 +129,7 @@ def get_config(arg: str = "tiny") -> ml_collections.ConfigDict:
                      f"{recipe!r}")
   config = configs.get_config(model)
   m = config.model
-  # This project's recipe: bin-centre decoding (no half-bin drift in closed loop) and a
-  # BatchNorm decay whose moving statistics catch up within ~50 steps (0.99 keeps 30% of the
-  # initial statistics after 120 steps).
-  m.float_decoding = "bin_centre"
-  m.batch_norm_momentum = 0.9
+  set_model_recipe(m, "project")
   config.data = data_config.get_config()
   config.data.image_height = m.image_height
   config.data.image_width = m.image_width

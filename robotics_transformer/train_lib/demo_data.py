@@ -2,7 +2,8 @@
 
 ``with_demo_dataset(config)`` makes the dataset if absent (progress bar; resumable, so an
 interrupted generation continues) and returns a copy of ``config`` whose ``data.datasets`` is
-just it, holding out the paper's unseen instructions (``data.config.with_classroom_holdout``). The cache folder name carries a fingerprint of the generation settings, so changing
+just it, holding out the paper's unseen instructions (``data.config.with_classroom_holdout``).
+The cache folder name carries a fingerprint of the generation settings, so changing
 them makes a new dataset instead of reusing a different one.
 
 Sources (``config.demo_data.source``):
