@@ -41,7 +41,7 @@ retries it (its training resumes from its last checkpoint).
 
 Scales (``evaluation.comparison.SCALES``): ``cpu`` = the tiny base model, 64 x 80 images, the
 ``pick`` skill, 48 demos, 100 steps of batch 4, 2 episodes per suite level (sized so that every
-row runs on a 2-core CPU in one sitting; WORKSPACE_NOTES.md has the measured time); ``gpu`` =
+row runs on a 2-core CPU in one sitting; benchmarks/results/paper_table_runs.md has the measured time); ``gpu`` =
 the released RT-1 size, 256 x 320 images, all seen skills.
 """
 

@@ -14,7 +14,7 @@ Examples::
 
 Re-running with the same ``--workdir`` resumes from its newest readable checkpoint. Multi-host:
 set JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID on every host (see
-WORKSPACE_NOTES.md); every host runs the same command.
+docs/training_loop.md); every host runs the same command.
 """
 
 from __future__ import annotations

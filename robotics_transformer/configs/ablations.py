@@ -21,7 +21,7 @@ Rows (``ROWS``):
 Widths of BC-Z and Gato follow the base: the ``rt1``-sized base gives ResNet-18 and a
 12-layer Gato of 16 x 16 patches at 288 x 288 (324 patches per frame); the ``tiny`` base gives
 an eighth-width ResNet and a 6-layer Gato of width 128 on 16 x 16 patches at 96 x 96 (36
-patches). Parameter counts: WORKSPACE_NOTES.md, "Baselines and ablations".
+patches). Parameter counts: docs/baselines.md.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def _gato(m, full):
     m.num_layers = 12
     # 12 x [32, 8, 2016, 2016] float32 attention tensors: ~134 GiB at batch 32 without
     # recomputation (OOM on an H200); with it one block's are live at a time (58.4 GiB peak,
-    # 691 ms per step on an H100: WORKSPACE_NOTES "Baselines and ablations").
+    # 691 ms per step on an H100: docs/baselines.md).
     m.remat_layers = True
   else:
     m.num_layers, m.num_heads, m.feed_forward_size = 6, 4, 128

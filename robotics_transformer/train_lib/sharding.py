@@ -2,7 +2,7 @@
 
 The mesh has one axis, ``"data"``: batches are split along their first dimension over it
 (the input pipeline places them so), the train state is replicated. Multi-host runs call
-:func:`initialize_distributed` first (see WORKSPACE_NOTES.md for the launch command).
+:func:`initialize_distributed` first (see docs/training_loop.md for the launch command).
 """
 
 from __future__ import annotations
