@@ -1,38 +1,46 @@
 #!/usr/bin/env bash
-# On the GPU machine, after install_device_site.sh (same machine): runs benchmarks/paper_table.py
-# with the given flags into /tmp/ptg, seeded once from a carried .devsite/ptg/paper_table.json
-# (rows already evaluated are reused; a rerun on the same machine resumes training from the
-# rows' checkpoints). Every 10 s it copies paper_table.* and the log's tail to $OUT, so a call
-# that runs past its limit still brings back what finished. The Warp kernel cache lives in
-# /tmp/warpcache, seeded from a carried .devsite/warpcache.tgz and sent back as
-# $OUT/warpcache.tgz whenever it grows (carry it next time: saves the ~3 min of first-use CUDA
-# kernel builds; Warp keys its kernels by version and GPU arch, so a mismatch only rebuilds).
-# Usage, from the repo root there:
-#   bash benchmarks/device_paper_table.sh --scale=gpu --rows=bcz,rt1 --steps=500 ...
+# On the GPU machine, from the repo root: benchmarks/paper_table.py inside calls of at most 10
+# minutes, through benchmarks/device_run.sh (which installs the carried site once per machine).
+# The table lives in /tmp/ptg: a rerun on the same warm machine reuses the demos and the rows
+# already evaluated, and resumes a row cut off mid-training from its last checkpoint (pass
+# --checkpoint_every). A fresh machine is seeded once from a carried .devsite/ptg/paper_table.json
+# (its rows are not evaluated again) and .devsite/warpcache.tgz (Warp's CUDA kernels, built in
+# ~2 min on first use otherwise). Every 15 s it copies the table, each row's metrics.jsonl and
+# the log's tail to $OUT, so a call cut at its limit still brings back what was measured; at the
+# end it also returns the Warp kernel cache as $OUT/warpcache.tgz. Usage:
+#   bash benchmarks/device_paper_table.sh LIMIT_S --scale=small --rows=rt1,bcz,gato \
+#       --checkpoint_every=500
 set -uo pipefail
-source benchmarks/device_setup.sh
-export PYTHONPATH="${PYTHONPATH}:/tmp/site" PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-export WARP_CACHE_PATH=/tmp/warpcache
-mkdir -p /tmp/ptg "$WARP_CACHE_PATH"
-if [ -z "$(ls -A "$WARP_CACHE_PATH")" ] && [ -f .devsite/warpcache.tgz ]; then
-  tar xzf .devsite/warpcache.tgz -C "$WARP_CACHE_PATH"
+limit=$1
+shift
+root=/tmp/ptg
+log=/tmp/ptg.log
+mkdir -p "$root" /tmp/warpcache
+if [ ! -f "$root/paper_table.json" ] && [ -f .devsite/ptg/paper_table.json ]; then
+  cp .devsite/ptg/paper_table.json "$root/"
 fi
-if [ ! -f /tmp/ptg/paper_table.json ] && [ -f .devsite/ptg/paper_table.json ]; then
-  cp .devsite/ptg/paper_table.json /tmp/ptg/
+if [ -z "$(ls -A /tmp/warpcache)" ] && [ -f .devsite/warpcache.tgz ]; then
+  tar xzf .devsite/warpcache.tgz -C /tmp/warpcache
 fi
 copy_out() {
-  cp /tmp/ptg/paper_table.* "$OUT"/ 2>/dev/null
-  grep -v "^Module\|^\s\|cuda_timer" /tmp/run.log | tail -80 > "$OUT/run_tail.log"
-  if [ ! -f "$OUT/warpcache.tgz" ] || [ -n "$(find "$WARP_CACHE_PATH" -newer "$OUT/warpcache.tgz" -print -quit)" ]; then
-    tar czf "$OUT/warpcache.tgz.part" -C "$WARP_CACHE_PATH" . && mv "$OUT/warpcache.tgz.part" "$OUT/warpcache.tgz"
-  fi
+  cp "$root"/paper_table.* "$OUT"/ 2>/dev/null
+  for metrics in "$root"/*/logs/metrics.jsonl; do
+    [ -f "$metrics" ] && cp "$metrics" "$OUT/$(basename "$(dirname "$(dirname "$metrics")")")_metrics.jsonl"
+  done
+  grep -v -E "^Module |^\s+\"|^Warp|^   |cuda_timer" "$log" | tr '\r' '\n' | grep -v "it/s]$" \
+    | tail -120 > "$OUT/run_tail.log"
 }
-(while sleep 10; do copy_out; done) &
+(while sleep 15; do copy_out; done) &
 watcher=$!
-echo "=== $(date -u) paper_table.py $*" >> /tmp/run.log
-python benchmarks/paper_table.py --out=/tmp/ptg "$@" >> /tmp/run.log 2>&1
+start=$(date +%s)
+echo "=== $(date -u) paper_table.py ($limit s) $*" >> "$log"
+timeout --signal=INT --kill-after=20 "$limit" bash benchmarks/device_run.sh \
+  python "$PWD/benchmarks/paper_table.py" --out="$root" "$@" >> "$log" 2>&1
 status=$?
-kill "$watcher"
+echo "=== paper_table.py exit $status after $(( $(date +%s) - start )) s" >> "$log"
+kill "$watcher" 2>/dev/null
 copy_out
-echo "paper_table.py exit $status"
+tar czf "$OUT/warpcache.tgz" -C /tmp/warpcache . 2>/dev/null
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>&1
+tail -5 "$log"
 exit "$status"

@@ -142,9 +142,10 @@ def collect_domain(domain: Domain, out: str, scale: row_training.Scale, demos: i
   """Scripted-expert demos of ``domain`` in ``<out>/demos_<key>`` (resumes a collection)."""
   return collect.collect_demos(
       os.path.join(out, f"demos_{domain.key}"), domain.tasks(), demos,
-      num_worlds=scale.num_worlds, height=scale.height, width=scale.width,
-      seed=seed + domain.seed_offset, name=f"{domain.label}_demos",
-      action_convention=domain.action_convention, progress=progress)
+      num_worlds=scale.collect_worlds or scale.num_worlds, height=scale.height,
+      width=scale.width, seed=seed + domain.seed_offset, name=f"{domain.label}_demos",
+      action_convention=domain.action_convention, labels=scale.labels,
+      schedule=scale.schedule, progress=progress)
 
 
 def mixture(model: Model, dataset_dirs: dict[str, str]) -> dict:

@@ -35,7 +35,10 @@ class Scale:
     demos: scripted-expert demos to collect (per dataset).
     steps, batch_size: training steps and global batch (windows).
     episodes: evaluation episodes per suite level.
-    num_worlds: simulated worlds in parallel (collection and evaluation).
+    num_worlds: simulated worlds in parallel in the evaluation (and the collection, unless
+      ``collect_worlds`` is set).
+    labels, schedule: the demos' action labels and task schedule (``sim.collect``).
+    collect_worlds: simulated worlds in parallel in the collection (0: ``num_worlds``).
   """
   base: str
   height: int
@@ -46,6 +49,9 @@ class Scale:
   batch_size: int
   episodes: int
   num_worlds: int
+  labels: str = "executed"
+  schedule: str = "tasks"
+  collect_worlds: int = 0
 
 
 SCALES = {
@@ -53,6 +59,12 @@ SCALES = {
                  num_worlds=8),
     "gpu": Scale("rt1", 256, 320, "seen", demos=1024, steps=3000, batch_size=64, episodes=48,
                  num_worlds=48),
+    # The GPU recipe's model and data (configs/training.py:small, the first RT-1 that succeeds)
+    # at a budget that fits three rows in one session's device time: 4x its demos, half its
+    # steps (the recipe's run stopped improving on held-out demos at 2,000 steps of 2,048).
+    "small": Scale("small", 128, 160, "seen", demos=8192, steps=3000, batch_size=128,
+                   episodes=64, num_worlds=256, labels="intended", schedule="skills",
+                   collect_worlds=512),
 }
 
 
