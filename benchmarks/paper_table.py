@@ -79,6 +79,7 @@ from robotics_transformer.sequence_agent import checkpointing
 from robotics_transformer.sequence_agent.sequence_policy import load_policy
 from robotics_transformer.sim import collect, suites
 from robotics_transformer.summary import count_parameters
+from robotics_transformer.train_lib import config_checks
 
 SUITES = ("seen", "unseen", "distractors", "backgrounds")
 # The paper's App. D.4 table (seen, unseen, distractors, backgrounds, inference ms).
@@ -283,6 +284,12 @@ def main(argv=None) -> int:
                                    else args.rows.split(","))]
   except ValueError as e:
     cli.usage_error(str(e))
+  for run in runs:  # every row's config checked before the collection, not after
+    try:
+      config_checks.check_config(training_config(run, scale, args, os.path.join(args.out,
+                                                                                "demos")))
+    except config_checks.ConfigError as e:
+      cli.usage_error(f"row {run.name}: {e}")
   os.makedirs(args.out, exist_ok=True)
   demos = collect.collect_demos(
       os.path.join(args.out, "demos"), suites.parse_tasks(scale.tasks),
@@ -312,8 +319,10 @@ def main(argv=None) -> int:
       except Exception as e:  # pylint: disable=broad-except
         # One row's failure (e.g. out of memory) must not cost the rows after it.
         traceback.print_exc()
-        message = str(e).strip().splitlines()
-        failed[run.name] = type(e).__name__ + (f": {message[0][:300]}" if message else "")
+        # The first line, or all of them where it only introduces a list (ConfigError's).
+        lines = [line.strip() for line in str(e).strip().splitlines()]
+        message = " ".join(lines) if lines and lines[0].endswith(":") else lines[0] if lines else ""
+        failed[run.name] = type(e).__name__ + (f": {message[:300]}" if message else "")
         print(f"row {run.name} FAILED ({failed[run.name]}); going on with the next row",
               file=sys.stderr, flush=True)
     if run.name not in failed:

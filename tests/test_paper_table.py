@@ -152,3 +152,25 @@ def test_a_failed_row_is_reported_and_the_others_still_run(pt, tmp_path, monkeyp
   ran.clear()
   pt.main(["--scale=cpu", "--rows=bcz,gato,rt1", "--demos=48", f"--out={tmp_path}"])
   assert ran == ["gato"]
+
+
+def test_a_row_config_error_fails_before_the_collection(pt, tmp_path, capsys):
+  # The small scale's recipe warms up for 200 steps, so 3 steps is an invalid schedule.
+  with pytest.raises(SystemExit):
+    pt.main(["--scale=small", "--rows=rt1", "--steps=3", "--demos=48", f"--out={tmp_path}"])
+  err = capsys.readouterr().err
+  assert "row rt1" in err and "config.train.num_train_steps" in err and "(200)" in err
+  assert not (tmp_path / "demos").exists()
+
+
+def test_small_scale_trains_the_gpu_recipe(pt):
+  # The small scale is configs/training.py:small's model and optimiser on the scale's demos.
+  from robotics_transformer.configs import training
+  recipe = training.get_config("small")
+  config = pt.training_config(pt.parse_run("rt1"), row_training.SCALES["small"], _args(),
+                              DATASET)
+  assert config.model.to_dict() == recipe.model.to_dict()
+  assert config.train.optimizer.to_dict() == recipe.train.optimizer.to_dict()
+  assert (config.data.batch_size, config.train.num_train_steps) == (128, 3000)
+  assert (config.data.image_height, config.data.image_width) == (128, 160)
+  assert not config.demo_data.enabled and config.sim_eval.every_steps == 0

@@ -137,19 +137,23 @@ def get_config(row: str, base: str = "tiny") -> ml_collections.ConfigDict:
 
 def training_config(row: str, base: str = "tiny", pretrained_efficientnet: str = ""
                     ) -> ml_collections.ConfigDict:
-  """The training config (``configs/training.py``) of ``base`` with the model of ``row``.
+  """The training config (``configs/training.py``) of ``base`` with the model of ``row``: the
+  row's edit applied to the training config's model (with its recipe fields, e.g. the ``small``
+  and ``tiny`` configs' ``crop_images=False``).
 
   ``pretrained_efficientnet`` (a ``convert_keras`` output folder) is used by the rows in
   ``PRETRAINED_ROWS`` and left empty for the others (``no_pretraining`` and the baselines,
   which have no EfficientNet).
   """
   from robotics_transformer.configs import training  # pylint: disable=g-import-not-at-top
+  if row not in _EDITS:
+    raise ValueError(f"unknown row {row!r}; choose from {list(ROWS)}")
   config = training.get_config(base)
-  model = get_config(row, base)
-  config.name = model.name
-  config.model = model.model
-  training.set_model_recipe(config.model, "project")   # BC-Z's network has neither field
-  config.data.time_sequence_length = model.model.time_sequence_length
+  config.name = f"{base}/{row}"
+  # The row's edit on the training config's model, so the recipe's model fields (decoding,
+  # BatchNorm decay, crop) stay as the base's training config sets them.
+  _EDITS[row](config.model, _full_size(config.model))
+  config.data.time_sequence_length = config.model.time_sequence_length
   config.train.pretrained_efficientnet = (pretrained_efficientnet if row in PRETRAINED_ROWS
                                           else "")
   return config
