@@ -32,13 +32,15 @@ from absl import flags
 from ml_collections import config_flags
 
 from robotics_transformer import cli
+from robotics_transformer.experiments import demo_data
 from robotics_transformer.train_lib import config_checks
 from robotics_transformer.train_lib import curves
 from robotics_transformer.train_lib import data_flag
 from robotics_transformer.train_lib import launch
 from robotics_transformer.train_lib import metric_writers
 from robotics_transformer.train_lib import sharding
-from robotics_transformer.train_lib.loop import TrainResult, train_and_evaluate
+from robotics_transformer.train_lib.loop import TrainResult, enable_compilation_cache
+from robotics_transformer.train_lib.loop import train_and_evaluate
 from robotics_transformer.train_lib.sim_eval import format_table, make_sim_evaluator
 
 _DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs",
@@ -123,6 +125,9 @@ def main(argv: list[str]) -> None:
   workdir = os.path.abspath(_WORKDIR.value)
   evaluator = (make_sim_evaluator(config, os.path.join(workdir, VIDEO_DIR))
                if config.sim_eval.enabled else None)
+  if config.demo_data.enabled:  # the loop only reads datasets: the demo set is made here
+    enable_compilation_cache(config.train.compilation_cache_dir)  # its collection compiles
+    config = demo_data.with_demo_dataset(config)
   result = train_and_evaluate(config, workdir, evaluator=evaluator,
                               progress=not _NO_PROGRESS.value)
   if jax.process_index() == 0:

@@ -8,7 +8,8 @@ import pytest
 
 from robotics_transformer.configs import training
 from robotics_transformer.data import sources
-from robotics_transformer.train_lib import demo_data
+from robotics_transformer.experiments import demo_data
+from robotics_transformer.train_lib import loop
 
 
 def demo_config(cache_dir):
@@ -28,6 +29,7 @@ def test_generated_once_then_cached(tmp_path):
   assert list(first.data.datasets) == ["demo"] and os.path.isdir(folder)
   assert len(sources.EpisodeSource(folder, "train")) == 4
   assert "fractal" in config.data.datasets  # the input config is not modified
+  loop.check_demo_data_prepared(first)      # the loop accepts the prepared config
   marker = os.path.join(tmp_path, demo_data.demo_dataset_name(config), demo_data.COMPLETE_MARKER)
   stamp = os.stat(marker).st_mtime_ns
   again = demo_data.with_demo_dataset(config)

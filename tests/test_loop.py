@@ -306,3 +306,56 @@ def test_bad_config_is_refused_before_anything_runs(dataset, tmp_path, section, 
                                        rf"got {value}"):
     loop.train_and_evaluate(config, str(workdir), network=FakeNetwork(), progress=False)
   assert not workdir.exists()
+
+
+TRAIN_LIB = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                         "robotics_transformer", "train_lib")
+
+
+def test_train_lib_never_imports_the_simulator_or_the_experiments():
+  # Importing every train_lib module loads no simulator module (nor the demo-data preparation
+  # above it, which collects demos in the simulator).
+  code = ("import pkgutil, importlib, sys\n"
+          "import robotics_transformer.train_lib as t\n"
+          "import robotics_transformer.train_lib.loop\n"
+          "for m in pkgutil.iter_modules(t.__path__):\n"
+          "  importlib.import_module('robotics_transformer.train_lib.' + m.name)\n"
+          "print(sorted(n for n in sys.modules if n.startswith(('robotics_transformer.sim', "
+          "'robotics_transformer.experiments'))))\n")
+  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                        timeout=300)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  assert proc.stdout.strip().splitlines()[-1] == "[]"
+  # Nor does any function of theirs import one later (imports inside functions included).
+  import ast
+  for name in sorted(os.listdir(TRAIN_LIB)):
+    if not name.endswith(".py"):
+      continue
+    with open(os.path.join(TRAIN_LIB, name)) as f:
+      tree = ast.parse(f.read())
+    for node in ast.walk(tree):
+      if isinstance(node, ast.ImportFrom) and node.module:
+        targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+      elif isinstance(node, ast.Import):
+        targets = [a.name for a in node.names]
+      else:
+        continue
+      upward = [t for t in targets if t.startswith(("robotics_transformer.sim",
+                                                     "robotics_transformer.experiments"))]
+      assert not upward, f"train_lib/{name}:{node.lineno} imports {upward}"
+
+
+def test_an_unprepared_demo_config_is_refused_before_anything_runs(dataset, tmp_path):
+  config = worker_config(dataset, 2)
+  config.demo_data.enabled = True   # asks for the demo set, which only the CLI prepares
+  config.demo_data.cache_dir = str(tmp_path / "cache")
+  workdir = tmp_path / "run"
+  with pytest.raises(ValueError, match=r"config.demo_data.enabled: the training loop does not "
+                                       r"make the demo set.*got syn="):
+    loop.train_and_evaluate(config, str(workdir), network=FakeNetwork(), progress=False)
+  assert not workdir.exists()
+  inside = worker_config(dataset, 2)
+  inside.demo_data.enabled = True
+  inside.demo_data.cache_dir = os.path.dirname(os.path.dirname(dataset))  # dataset lies below
+  loop.check_demo_data_prepared(inside)
+  loop.check_demo_data_prepared(worker_config(dataset, 2))  # demo set off: nothing to check

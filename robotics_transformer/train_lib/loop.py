@@ -1,7 +1,8 @@
 """The training loop behind ``python -m robotics_transformer.train`` (the role of the original's
 TF-Agents ``Learner`` driving ``SequenceAgent.train``).
 
-``train_and_evaluate(config, workdir)``:
+``train_and_evaluate(config, workdir)`` trains on the datasets ``config.data`` names; it never
+makes one (the ``train`` CLI prepares the embedded demo set first, ``experiments.demo_data``):
 
 0. the config checked (``config_checks``: every bad value named at once), then every
    episode of the splits it will read checked once (``data.validate_episodes``;
@@ -44,7 +45,6 @@ from robotics_transformer.sequence_agent import checkpointing
 from robotics_transformer.sequence_agent import sequence_agent as agent_lib
 from robotics_transformer.sequence_agent import train_state as train_state_lib
 from robotics_transformer.train_lib import config_checks
-from robotics_transformer.train_lib import demo_data
 from robotics_transformer.train_lib import metric_writers
 from robotics_transformer.train_lib import sharding
 from robotics_transformer.train_lib.sim_eval import SimEvalResult, SimEvaluator, result_scalars
@@ -63,7 +63,9 @@ class TrainResult:
   best_step: int | None
 
 
-def _enable_compilation_cache(path: str) -> None:
+def enable_compilation_cache(path: str) -> None:
+  """JAX's persistent compilation cache in ``path`` (``train.compilation_cache_dir``; "":
+  off), for programs that take at least a second to compile."""
   if path:
     jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
@@ -110,6 +112,26 @@ def evaluate_offline(eval_step, state, config: ml_collections.ConfigDict,
   return agent_lib.summarize(total)
 
 
+def check_demo_data_prepared(config: ml_collections.ConfigDict) -> None:
+  """Raises ValueError when ``config.demo_data.enabled`` but ``config.data.datasets`` is not the
+  prepared demo set: the loop trains on the datasets its config names and never makes one;
+  ``experiments.demo_data.with_demo_dataset(config)`` (run by the ``train`` CLI) puts the demo
+  set, a folder under ``demo_data.cache_dir``, there first."""
+  if not config.demo_data.enabled:
+    return
+  cache = os.path.abspath(os.path.expanduser(config.demo_data.cache_dir))
+  outside = [f"{label}={dataset.dataset!r}" for label, dataset in config.data.datasets.items()
+             if not os.path.abspath(os.path.expanduser(str(dataset.dataset))).startswith(
+                 cache + os.sep)]
+  if outside or not config.data.datasets:
+    raise ValueError(
+        "config.demo_data.enabled: the training loop does not make the demo set; expected "
+        f"config.data.datasets to be the prepared one, under demo_data.cache_dir={cache!r} "
+        "(experiments.demo_data.with_demo_dataset(config) prepares it, as the train CLI "
+        "does), got " + (", ".join(outside) or "no dataset")
+        + "; or set config.demo_data.enabled=False to train on config.data.datasets")
+
+
 def skipped_steps_message(train_metrics: Mapping[str, float], interval_steps: int,
                           done: int) -> str | None:
   """The warning for a logging interval with skipped steps (``nonfinite_steps`` is the fraction
@@ -139,9 +161,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
   config_checks.check_config(config)  # every field, before anything runs
   train_cfg = config.train
   workdir = os.path.abspath(workdir)
-  _enable_compilation_cache(train_cfg.compilation_cache_dir)
-  if config.demo_data.enabled:
-    config = demo_data.with_demo_dataset(config)
+  check_demo_data_prepared(config)
+  enable_compilation_cache(train_cfg.compilation_cache_dir)
   mesh = sharding.make_mesh()
   sharding.check_batch_size(config.data.batch_size, mesh, train_cfg.accumulation_steps)
   if config.data.get("validate_episodes", True):  # before anything is built or written

@@ -1,5 +1,9 @@
 """The embedded default's demo dataset: generated once into a cache folder, then reused.
 
+Prepared by the training CLI (``robotics_transformer.train``) before it calls the training
+loop, which only reads the datasets its config names (``train_lib`` never reaches the
+simulator or the RLDS writer).
+
 ``with_demo_dataset(config)`` makes the dataset if absent (progress bar; resumable, so an
 interrupted generation continues) and returns a copy of ``config`` whose ``data.datasets`` is
 just it, holding out the paper's unseen instructions (``data.config.with_classroom_holdout``).
