@@ -32,30 +32,8 @@ from absl import flags
 
 from robotics_transformer import cli, configs, models
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
-from robotics_transformer.transformer_network import TransformerNetwork
 
 MODES = ("cached", "rewindow", "sequential")
-
-
-def sequential_step(module: TransformerNetwork, observation, state):
-  """The original's decoding: encode the new frame, then one transformer pass per action
-  token, writing each argmax token into the action-token buffer before the next pass (pass 1
-  is ``infer_step``'s; passes 2..A are ``window_logits`` on the updated buffer)."""
-  _, new_state, aux = module.infer_step(observation, state)
-  t_len, n, a = module.time_sequence_length, module.tokens_per_image, module.tokens_per_action
-  time_step = jnp.minimum(state["seq_idx"], t_len - 1)
-  start = n - 1 + time_step * module.tokens_per_step
-  rows = jnp.arange(time_step.shape[0])
-  tokens = aux["action_tokens"]
-  buffer = new_state["action_tokens"].at[rows, time_step].set(0)
-  for k in range(a):
-    if k > 0:
-      logits = module.window_logits(new_state["context_image_tokens"], buffer)
-      token = jnp.argmax(logits[rows, start + k], axis=-1).astype(jnp.int32)
-      tokens = tokens.at[:, k].set(token)
-    buffer = buffer.at[rows, time_step, k].set(tokens[:, k])
-  new_state = dict(new_state, action_tokens=buffer)
-  return module.action_tokenizer.detokenize(tokens), new_state, tokens
 
 
 def make_steppers(policy: SequencePolicy) -> dict[str, Callable]:
@@ -78,8 +56,9 @@ def make_steppers(policy: SequencePolicy) -> dict[str, Callable]:
     return out["predicted_tokens"][:, -1], window
 
   def sequential(variables, state, obs):
-    _, state, tokens = net.apply(variables, obs, state, method=sequential_step)
-    return tokens, state
+    # The original's decoding: one transformer pass per action token (decode_per_token).
+    _, state, aux = net.apply(variables, obs, state, per_token=True, method="infer_step")
+    return aux["action_tokens"], state
 
   return {"cached": jax.jit(cached), "rewindow": jax.jit(rewindow),
           "sequential": jax.jit(sequential)}

@@ -14,15 +14,20 @@ Two calls:
   logits of all T x A targets, the labels and the original's loss normalisation.
 * ``infer_step(observation, state)``: one new frame [B, ...] with an explicit state (image-token
   cache of the last T frames, action tokens, ``seq_idx``) -> (actions, new state). Only the new
-  frame is encoded; the window is rolled left once full. All A action tokens come from ONE
-  transformer pass (the original runs A passes; since action inputs are zeroed and masked, every
-  pass sees the same inputs and yields the same tokens).
+  frame is encoded; the window is rolled left once full (``advance_window``, ``next_state``:
+  every variant steps its window with these two). All A action tokens come from ONE
+  transformer pass (the original runs A passes, ``decode_per_token``; since action inputs are
+  zeroed and masked, every pass sees the same inputs and yields the same tokens).
+
+Variants change behaviour through fields, not by overriding methods: ``autoregressive_actions``
+(action tokens fed back, a plain causal mask, per-token decoding) is the paper's
+"RT-1 w/ auto-regressive actions" (``baselines.rt1_variants``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -39,6 +44,57 @@ from robotics_transformer.tokenizers.image_tokenizer import RT1ImageTokenizer
 from robotics_transformer.transformer import Transformer
 
 NetworkState = dict[str, jax.Array]
+
+
+class Window(NamedTuple):
+  """The inference window with one new frame in it (``advance_window``).
+
+  Attributes:
+    image_tokens: [B, T, N, C], the new frame's tokens in its slot.
+    action_tokens: [B, T, A] int, rolled like the images; the new step's slot still holds the
+      tokens it had before (``next_state`` writes the step's decoded tokens there).
+    time_step: [B] int, the new frame's slot (``min(seq_idx, T - 1)``).
+    slot: [B, T] bool, one-hot of ``time_step``.
+    seq_idx: [B] int, frames seen before the new one (capped at T).
+  """
+
+  image_tokens: jax.Array
+  action_tokens: jax.Array
+  time_step: jax.Array
+  slot: jax.Array
+  seq_idx: jax.Array
+
+
+def advance_window(state: NetworkState, new_image_tokens: jax.Array) -> Window:
+  """Puts one frame's image tokens [B, 1, N, C] into ``state``'s window (T = the cache's
+  length): slots 0..T-1 fill first, then the window rolls left by one per frame (image and
+  action tokens together), so the new frame is always in slot ``min(seq_idx, T - 1)``."""
+  t_len = state["context_image_tokens"].shape[1]
+  seq_idx = state["seq_idx"]
+  time_step = jnp.minimum(seq_idx, t_len - 1)
+  full = seq_idx == t_len
+  slot = jax.nn.one_hot(time_step, t_len, dtype=jnp.bool_)  # [B, T]
+
+  def roll_if_full(x):
+    rolled = jnp.roll(x, -1, axis=1)
+    return jnp.where(full.reshape((-1,) + (1,) * (x.ndim - 1)), rolled, x)
+
+  image_cache = roll_if_full(state["context_image_tokens"])
+  image_cache = jnp.where(slot[:, :, None, None], new_image_tokens.astype(image_cache.dtype),
+                          image_cache)
+  return Window(image_cache, roll_if_full(state["action_tokens"]), time_step, slot, seq_idx)
+
+
+def next_state(window: Window, step_tokens: jax.Array) -> NetworkState:
+  """The state after the window's step: ``step_tokens`` [B, A] int (the step's action tokens)
+  written into the new frame's slot, ``seq_idx`` advanced (capped at T)."""
+  t_len = window.image_tokens.shape[1]
+  return {
+      "context_image_tokens": window.image_tokens,
+      "action_tokens": jnp.where(window.slot[:, :, None], step_tokens[:, None, :],
+                                 window.action_tokens),
+      "seq_idx": jnp.minimum(window.seq_idx + 1, t_len).astype(jnp.int32),
+  }
 
 
 def make_attention_mask(time_sequence_length: int, tokens_per_image: int,
@@ -103,6 +159,9 @@ class TransformerNetwork(nn.Module):
     remat_layers: recompute transformer blocks in the backward pass (``Transformer``).
     image_padding: the EfficientNet's stride-2 padding, "keras" (RT-1) or "same" (RT-1-X).
     image_tokens_attend_actions: False for RT-1-X's attention mask (``make_attention_mask``).
+    autoregressive_actions: feed the window's action tokens back as inputs (RT-1 zeroes their
+      embeddings), attend with a plain causal mask, and decode each step's tokens one pass per
+      token (``decode_per_token``); the paper's "RT-1 w/ auto-regressive actions".
     world_vector_bound: when set, ``world_vector`` is tokenized in [-bound, bound] (RT-1-X: 2)
       instead of the spec's bounds.
     float_decoding: how float action tokens decode (``RT1ActionTokenizer``): the original's
@@ -135,6 +194,7 @@ class TransformerNetwork(nn.Module):
   remat_layers: bool = False
   image_padding: str = "keras"
   image_tokens_attend_actions: bool = True
+  autoregressive_actions: bool = False
   world_vector_bound: float | None = None
   float_decoding: str = "bin_lower_edge"
   batch_norm_momentum: float = BN_MOMENTUM
@@ -174,8 +234,18 @@ class TransformerNetwork(nn.Module):
     return self.time_sequence_length * self.tokens_per_step
 
   def attention_mask(self) -> np.ndarray:
+    """int32 [L, L], 1 = may attend: ``make_attention_mask``'s, or with
+    ``autoregressive_actions`` the plain causal (lower-triangular) mask."""
+    if self.autoregressive_actions:
+      return np.tril(np.ones((self.num_tokens, self.num_tokens), np.int32))
     return make_attention_mask(self.time_sequence_length, self.tokens_per_image,
                                self.tokens_per_action, self.image_tokens_attend_actions)
+
+  def step_positions(self, time_step: jax.Array) -> jax.Array:
+    """int [B, A]: the positions whose outputs predict the action tokens of the steps in
+    slots ``time_step`` [B] (rows of ``action_logit_positions``)."""
+    return jnp.asarray(action_logit_positions(
+        self.time_sequence_length, self.tokens_per_image, self.tokens_per_action))[time_step]
 
   def initial_state(self, batch_size: int) -> NetworkState:
     """The inference state before an episode's first frame (all zeros, ``seq_idx`` 0)."""
@@ -227,7 +297,8 @@ class TransformerNetwork(nn.Module):
     """[B, T, N, C] image tokens + [B, T, A] action tokens -> [B, T * (N + A), C]."""
     action_emb = self.action_token_emb(
         jax.nn.one_hot(action_tokens, self.vocab_size, dtype=self.dtype or jnp.float32))
-    action_emb = jnp.zeros_like(action_emb)  # As the original: past actions are not seen.
+    if not self.autoregressive_actions:
+      action_emb = jnp.zeros_like(action_emb)  # As the original: past actions are not seen.
     tokens = jnp.concatenate([image_tokens.astype(action_emb.dtype), action_emb], axis=2)
     b = tokens.shape[0]
     return tokens.reshape(b, -1, tokens.shape[-1])
@@ -244,11 +315,34 @@ class TransformerNetwork(nn.Module):
     ``image_tokens`` [B, T, N, C] (the state's ``context_image_tokens``) and ``action_tokens``
     [B, T, A] int (the state's action-token buffer) -> outputs [B, T * (N + A), vocab] at every
     position; action token k of step t is predicted at position ``t * (N + A) + N + k - 1``
-    (``action_logit_positions``). ``infer_step`` is this pass on its updated caches; calling
-    it once per token with the buffer updated in between is the original's A-pass decoding.
+    (``action_logit_positions``). ``decode_one_pass`` is this pass on the updated caches;
+    ``decode_per_token`` calls it once per token with the buffer updated in between.
     """
     return self._run_transformer(self._assemble_tokens(image_tokens, action_tokens),
                                  train=False)[0]
+
+  def transformer_pass(self, observations: Mapping[str, jax.Array],
+                       actions: Mapping[str, jax.Array], train: bool
+                       ) -> tuple[jax.Array, jax.Array | None, jax.Array]:
+    """The training call up to the transformer's outputs, over windows [B, T, ...].
+
+    Checks the inputs, tokenizes ``actions`` and the images, and runs the transformer on the
+    window: -> (outputs [B, T * (N + A), vocab] at every position, the attention scores or
+    None (``return_attention_scores``), the action labels [B, T, A]).
+    """
+    self._check_observation(observations, lead=2)
+    images = observations["image"]
+    b, t = images.shape[:2]
+    if t != self.time_sequence_length:
+      raise ValueError(f"observations['image'] has {t} frames, the network's "
+                       f"time_sequence_length is {self.time_sequence_length}")
+    labels = self.action_tokenizer.tokenize(actions)
+    if labels.shape[:2] != (b, t):
+      raise ValueError(f"actions have leading shape {labels.shape[:2]}, observations {(b, t)}")
+    image_tokens = self._tokenize_images(images, observations["natural_language_embedding"],
+                                         train)
+    outputs, scores = self._run_transformer(self._assemble_tokens(image_tokens, labels), train)
+    return outputs, scores, labels
 
   def __call__(self, observations: Mapping[str, jax.Array],
                actions: Mapping[str, jax.Array], train: bool = False) -> dict[str, Any]:
@@ -260,19 +354,8 @@ class TransformerNetwork(nn.Module):
     at step T - 1) and, with ``return_attention_scores``, ``attention_scores``.
     Needs the ``crop`` rng in training (when ``crop_images``) and ``dropout``.
     """
-    self._check_observation(observations, lead=2)
-    images = observations["image"]
-    b, t = images.shape[:2]
-    if t != self.time_sequence_length:
-      raise ValueError(f"observations['image'] has {t} frames, the network's "
-                       f"time_sequence_length is {self.time_sequence_length}")
-    tokenizer = self.action_tokenizer
-    labels = tokenizer.tokenize(actions)
-    if labels.shape[:2] != (b, t):
-      raise ValueError(f"actions have leading shape {labels.shape[:2]}, observations {(b, t)}")
-    image_tokens = self._tokenize_images(images, observations["natural_language_embedding"],
-                                         train)
-    logits, scores = self._run_transformer(self._assemble_tokens(image_tokens, labels), train)
+    logits, scores, labels = self.transformer_pass(observations, actions, train)
+    b, t = labels.shape[:2]
     positions = action_logit_positions(t, self.tokens_per_image, self.tokens_per_action)
     action_logits = logits[:, positions.reshape(-1)].reshape(b, t, self.tokens_per_action, -1)
     ce = optax.softmax_cross_entropy_with_integer_labels(action_logits, labels)
@@ -283,48 +366,66 @@ class TransformerNetwork(nn.Module):
         "action_labels": labels,
         "action_loss": action_loss,
         "predicted_tokens": predicted,
-        "actions": tokenizer.detokenize(predicted[:, -1]),
+        "actions": self.action_tokenizer.detokenize(predicted[:, -1]),
     }
     if scores is not None:
       outputs["attention_scores"] = scores
     return outputs
 
-  def infer_step(self, observation: Mapping[str, jax.Array], state: NetworkState
+  def add_frame(self, observation: Mapping[str, jax.Array], state: NetworkState) -> Window:
+    """Checks ``observation`` (``image`` [B, H, W, 3], ``natural_language_embedding``
+    [B, D]), encodes its frame and puts the tokens into ``state``'s window
+    (``advance_window``)."""
+    self._check_observation(observation, lead=1)
+    new_tokens = self._tokenize_images(observation["image"][:, None],
+                                       observation["natural_language_embedding"][:, None],
+                                       train=False)  # [B, 1, N, C]
+    return advance_window(state, new_tokens)
+
+  def decode_one_pass(self, window: Window) -> tuple[jax.Array, jax.Array]:
+    """The new step's A action tokens from one transformer pass over ``window``: (tokens
+    [B, A] int (argmax), their logits [B, A, vocab])."""
+    logits = self.window_logits(window.image_tokens, window.action_tokens)
+    positions = self.step_positions(window.time_step)  # [B, A]
+    step_logits = jnp.take_along_axis(logits, positions[:, :, None], axis=1)  # [B, A, V]
+    return jnp.argmax(step_logits, axis=-1).astype(jnp.int32), step_logits
+
+  def decode_per_token(self, window: Window) -> tuple[jax.Array, jax.Array]:
+    """The original's decoding: A transformer passes over ``window``, pass k reading token k
+    (argmax) with tokens 0..k-1 of the step written into its slot (zeros after them). Same
+    outputs as ``decode_one_pass``; what ``autoregressive_actions`` networks need, since they
+    see the tokens fed back."""
+    positions = self.step_positions(window.time_step)  # [B, A]
+    step_tokens = jnp.zeros((window.image_tokens.shape[0], self.tokens_per_action), jnp.int32)
+    step_logits = []
+    for k in range(self.tokens_per_action):
+      fed_back = jnp.where(window.slot[:, :, None], step_tokens[:, None, :], window.action_tokens)
+      logits = self.window_logits(window.image_tokens, fed_back)
+      logits_k = jnp.take_along_axis(logits, positions[:, k, None, None], axis=1)[:, 0]
+      step_tokens = step_tokens.at[:, k].set(jnp.argmax(logits_k, axis=-1).astype(jnp.int32))
+      step_logits.append(logits_k)
+    return step_tokens, jnp.stack(step_logits, axis=1)
+
+  def infer_step(self, observation: Mapping[str, jax.Array], state: NetworkState,
+                 per_token: bool | None = None
                  ) -> tuple[dict[str, jax.Array], NetworkState, dict[str, jax.Array]]:
     """One control step for a batch of episodes: (actions, new state, aux).
 
     ``observation``: ``image`` [B, H, W, 3] (uint8), ``natural_language_embedding`` [B, D].
-    ``state``: from ``initial_state`` or the previous call. ``aux`` holds the step's
+    ``state``: from ``initial_state`` or the previous call. ``per_token``: decode with
+    ``decode_per_token`` (the original's A passes) instead of ``decode_one_pass``; None: only
+    when ``autoregressive_actions`` (which cannot decode in one pass). ``aux`` holds the step's
     ``action_logits`` [B, A, vocab] and ``action_tokens`` [B, A].
     """
-    self._check_observation(observation, lead=1)
-    t_len = self.time_sequence_length
-    seq_idx = state["seq_idx"]
-    time_step = jnp.minimum(seq_idx, t_len - 1)
-    full = seq_idx == t_len
-    new_tokens = self._tokenize_images(observation["image"][:, None],
-                                       observation["natural_language_embedding"][:, None],
-                                       train=False)  # [B, 1, N, C]
-    slot = jax.nn.one_hot(time_step, t_len, dtype=jnp.bool_)  # [B, T]
-
-    def roll_if_full(x):
-      rolled = jnp.roll(x, -1, axis=1)
-      return jnp.where(full.reshape((-1,) + (1,) * (x.ndim - 1)), rolled, x)
-
-    image_cache = roll_if_full(state["context_image_tokens"])
-    image_cache = jnp.where(slot[:, :, None, None], new_tokens.astype(image_cache.dtype),
-                            image_cache)
-    action_cache = roll_if_full(state["action_tokens"])
-    logits = self.window_logits(image_cache, action_cache)
-    start = self.tokens_per_image - 1 + time_step * self.tokens_per_step  # [B]
-    index = start[:, None] + jnp.arange(self.tokens_per_action)[None, :]  # [B, A]
-    step_logits = jnp.take_along_axis(logits, index[:, :, None], axis=1)  # [B, A, V]
-    tokens = jnp.argmax(step_logits, axis=-1).astype(jnp.int32)
-    action_cache = jnp.where(slot[:, :, None], tokens[:, None, :], action_cache)
-    new_state = {
-        "context_image_tokens": image_cache,
-        "action_tokens": action_cache,
-        "seq_idx": jnp.minimum(seq_idx + 1, t_len).astype(jnp.int32),
-    }
+    if per_token is None:
+      per_token = self.autoregressive_actions
+    if self.autoregressive_actions and not per_token:
+      raise ValueError("infer_step: per_token=False, but a network with "
+                       "autoregressive_actions feeds each action token back, so it decodes "
+                       "one pass per token (per_token=True or None)")
+    window = self.add_frame(observation, state)
+    decode = self.decode_per_token if per_token else self.decode_one_pass
+    tokens, step_logits = decode(window)
     actions = self.action_tokenizer.detokenize(tokens)
-    return actions, new_state, {"action_logits": step_logits, "action_tokens": tokens}
+    return (actions, next_state(window, tokens),
+            {"action_logits": step_logits, "action_tokens": tokens})

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from robotics_transformer import models
-from robotics_transformer.transformer_network import (action_logit_positions,
-                                                      make_attention_mask)
+from robotics_transformer.transformer_network import (action_logit_positions, advance_window,
+                                                      make_attention_mask, next_state)
 
 
 def original_mask(t, n, a):
@@ -238,3 +238,75 @@ def test_input_errors(tiny_network, random_variables, tiny_config):
                        actions)
   with pytest.raises(KeyError, match="natural_language_embedding"):
     tiny_network.apply(random_variables, {"image": images}, actions)
+
+
+def test_advance_window_and_next_state_follow_a_sliding_window():
+  """The window helper against a list of the last T frames: frame i sits in slot
+  min(i, T - 1); action tokens move with their frames; seq_idx is capped at T."""
+  t_len, n, c, a = 3, 2, 1, 2
+  state = {"context_image_tokens": jnp.zeros((1, t_len, n, c)),
+           "action_tokens": jnp.zeros((1, t_len, a), jnp.int32),
+           "seq_idx": jnp.zeros((1,), jnp.int32)}
+  frames, tokens = [], []  # the reference: every frame and its step's tokens so far
+  for i in range(5):
+    window = advance_window(state, jnp.full((1, 1, n, c), 10.0 + i))
+    slot = min(i, t_len - 1)
+    assert int(window.time_step[0]) == slot
+    np.testing.assert_array_equal(np.asarray(window.slot[0]), np.arange(t_len) == slot)
+    frames.append(10.0 + i)
+    kept = frames[-t_len:]
+    np.testing.assert_array_equal(np.asarray(window.image_tokens)[0, :len(kept), 0, 0], kept)
+    earlier = np.asarray(tokens[len(tokens) - (len(kept) - 1):]).reshape(-1, a)
+    np.testing.assert_array_equal(np.asarray(window.action_tokens)[0, :len(kept) - 1], earlier)
+    step_tokens = jnp.asarray([[i, 100 + i]], jnp.int32)
+    state = next_state(window, step_tokens)
+    tokens.append([i, 100 + i])
+    np.testing.assert_array_equal(np.asarray(state["action_tokens"])[0, :len(kept)],
+                                  tokens[-len(kept):])
+    assert int(state["seq_idx"][0]) == min(i + 1, t_len)
+
+
+def test_per_token_decoding_equals_the_original_loop(tiny_network, random_variables,
+                                                     tiny_config):
+  """infer_step(per_token=True) (``decode_per_token``) against the original's loop written
+  out here: pass k reads token k with tokens 0..k-1 of the step in its slot; and both give
+  what one pass gives."""
+  images, context = _episode(tiny_config.model, 3, seed=9)
+  step = jax.jit(functools.partial(tiny_network.apply, method=tiny_network.infer_step),
+                 static_argnames="per_token")
+  window_logits = jax.jit(functools.partial(tiny_network.apply,
+                                            method=tiny_network.window_logits))
+  n, a = tiny_network.tokens_per_image, tiny_network.tokens_per_action
+  state = tiny_network.initial_state(2)
+  for i in range(3):
+    obs = {"image": images[:, i], "natural_language_embedding": context[:, i]}
+    _, one_state, one = step(random_variables, obs, state)
+    _, seq_state, seq = step(random_variables, obs, state, per_token=True)
+    buffer = np.asarray(one_state["action_tokens"]).copy()
+    buffer[:, i] = 0
+    want = []
+    for k in range(a):
+      logits = np.asarray(window_logits(random_variables, one_state["context_image_tokens"],
+                                        jnp.asarray(buffer)))
+      buffer[:, i, k] = logits[:, i * (n + a) + n - 1 + k].argmax(-1)
+      want.append(buffer[:, i, k].copy())
+    np.testing.assert_array_equal(np.asarray(seq["action_tokens"]), np.stack(want, -1))
+    np.testing.assert_array_equal(np.asarray(seq["action_tokens"]),
+                                  np.asarray(one["action_tokens"]))
+    np.testing.assert_allclose(np.asarray(seq["action_logits"]),
+                               np.asarray(one["action_logits"]), rtol=1e-5, atol=1e-5)
+    for key in one_state:
+      np.testing.assert_array_equal(np.asarray(seq_state[key]), np.asarray(one_state[key]))
+    state = one_state
+
+
+def test_autoregressive_field_needs_per_token_decoding(tiny_config, tiny_variables):
+  network = models.build_network(tiny_config.model, autoregressive_actions=True)
+  np.testing.assert_array_equal(network.attention_mask(),
+                                np.tril(np.ones((network.num_tokens,) * 2, np.int32)))
+  obs = {"image": jnp.zeros((1, tiny_config.model.image_height, tiny_config.model.image_width,
+                             3), jnp.uint8),
+         "natural_language_embedding": jnp.zeros((1, 512), jnp.float32)}
+  with pytest.raises(ValueError, match="per_token=False.*autoregressive_actions"):
+    network.apply(tiny_variables, obs, network.initial_state(1), per_token=False,
+                  method=network.infer_step)
