@@ -41,7 +41,6 @@ import orbax.checkpoint as ocp
 from absl import flags
 
 from robotics_transformer import cli
-from robotics_transformer.checkpoints import variable_mapping
 from robotics_transformer.film_efficientnet import keras_layout
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
     IMAGENET_STDDEV_RGB, VARIANTS, EfficientNet, round_filters)
@@ -151,10 +150,10 @@ def convert_h5(path: str, stem_rescaling: str = "auto"
       aliases = _KERAS3_NAMES.get(kinds.get(name), {})
       values.update({f"{name}/{aliases.get(w, w)}": value for w, value in weights.items()})
   expected = keras_layout.flat_leaves(efficientnet_shapes(variant))
-  variable_mapping.check_mapping(path, {n: a.shape for n, a in values.items()}, mapping,
-                                 expected)
-  variables = variable_mapping.assemble(mapping, values.__getitem__,
-                                        description=os.path.basename(path))
+  keras_layout.check_mapping(path, {n: a.shape for n, a in values.items()}, mapping,
+                             expected)
+  variables = keras_layout.assemble(mapping, values.__getitem__,
+                                    description=os.path.basename(path))
   return variant, variables, fold
 
 

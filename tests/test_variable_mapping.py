@@ -57,3 +57,21 @@ def test_bad_depthwise_shape_and_unknown_target():
     variable_mapping.check_mapping("src", source, mapping, EXPECTED)
   assert "(k, k, C, 1)" in info.value.mismatched["dw"]
   assert "does not have" in info.value.mismatched["d"]
+
+
+def test_film_efficientnet_imports_nothing_of_the_checkpoints_package():
+  """The converters in checkpoints/ build on film_efficientnet's layout, never the reverse
+  (no import cycle between the two packages); function-level imports count too."""
+  import ast
+  import pathlib
+  folder = pathlib.Path(__file__).resolve().parents[1] / "film_efficientnet"
+  found = []
+  for path in sorted(folder.glob("*.py")):
+    for node in ast.walk(ast.parse(path.read_text())):
+      names = ([node.module or ""] if isinstance(node, ast.ImportFrom) else
+               [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+      if isinstance(node, ast.ImportFrom) and node.module == "robotics_transformer":
+        names = [f"robotics_transformer.{a.name}" for a in node.names]
+      found += [f"{path.name}: {n}" for n in names
+                if n.startswith("robotics_transformer.checkpoints")]
+  assert len(list(folder.glob("*.py"))) > 5 and found == []
