@@ -1,6 +1,7 @@
 """The training config's validation pass: each bad value named with the expected and found
 value, all at once, before anything runs; the unknown-override message."""
 
+import ml_collections
 import pytest
 
 from robotics_transformer.configs import training
@@ -43,7 +44,10 @@ def test_every_problem_is_listed_at_once():
 
 
 def test_image_size_changed_on_the_model_only_is_refused():
-  config = _config(model__image_height=32)
+  # training.get_config ties the data's fields to the model's (one change sets both), so the
+  # mismatch needs an untied copy, as a config read back from a JSON record is.
+  config = ml_collections.ConfigDict(_config().to_dict())
+  config.model.image_height = 32
   assert config.data.image_height != 32
   with pytest.raises(config_checks.ConfigError,
                      match=rf"config.data.image_height: expected 32 \(the value of "

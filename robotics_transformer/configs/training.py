@@ -119,6 +119,17 @@ def original_recipe(config: ml_collections.ConfigDict) -> ml_collections.ConfigD
   return config
 
 
+# Fields the data pipeline must share with the network it feeds (``config_checks``).
+SHARED_MODEL_FIELDS = ("image_height", "image_width", "time_sequence_length")
+
+
+def tie_data_to_model(config: ml_collections.ConfigDict) -> None:
+  """Makes ``config.data``'s ``SHARED_MODEL_FIELDS`` references to ``config.model``'s (in
+  place), so setting either (``--config.model.image_height=...``) sets both."""
+  for field in SHARED_MODEL_FIELDS:
+    config.data[field] = config.model.get_ref(field)
+
+
 def get_config(arg: str = "tiny") -> ml_collections.ConfigDict:
   """The training config for ``arg`` = ``"<model>"`` or ``"<model>,<recipe>"`` (a model config
   name; a recipe of ``RECIPES``, "project" by default; see the module docstring)."""
@@ -133,9 +144,7 @@ def get_config(arg: str = "tiny") -> ml_collections.ConfigDict:
   m = config.model
   set_model_recipe(m, "project")
   config.data = data_config.get_config()
-  config.data.image_height = m.image_height
-  config.data.image_width = m.image_width
-  config.data.time_sequence_length = m.time_sequence_length
+  tie_data_to_model(config)
   config.train = train_config()
   config.sim_eval = ml_collections.ConfigDict({
       "enabled": True, "every_steps": 10_000, "suite": "seen", "episodes": 48, "seed": 0,
