@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import flags
 
-from robotics_transformer import cli, configs, models
+from robotics_transformer import cli, configs, models, specs
 
 from records import publish
 
@@ -41,11 +41,8 @@ def bench(config_name: str, batch: int, dtype: str, repeats: int, variables) -> 
   network = models.build_network(config.model)
   rng = np.random.default_rng(0)
   t = config.model.time_sequence_length
-  obs = {
-      "image": jnp.asarray(rng.integers(0, 256, (batch, t, config.model.image_height,
-                                                 config.model.image_width, 3), np.uint8)),
-      "natural_language_embedding": jnp.asarray(rng.normal(size=(batch, t, 512)), jnp.float32),
-  }
+  obs_spec = specs.rt1_observation_spec(config.model.image_height, config.model.image_width)
+  obs = {k: jnp.asarray(v) for k, v in specs.random_values(obs_spec, (batch, t), rng).items()}
   actions = models.dummy_actions(network, batch, t)
   forward = jax.jit(lambda v, o, a: network.apply(v, o, a)["action_logits"])
   times = time_call(forward, variables, obs, actions, repeats=repeats)

@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from absl import flags
 
-from robotics_transformer import cli, configs, models
-from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
+from robotics_transformer import cli, configs, models, specs
+from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, random_observation
 
 MODES = ("cached", "rewindow", "sequential")
 
@@ -65,20 +65,9 @@ def make_steppers(policy: SequencePolicy) -> dict[str, Callable]:
 
 
 def initial_carry(policy: SequencePolicy, mode: str, batch: int):
-  if mode == "rewindow":
-    h, w, _ = policy.image_shape
-    t = policy.time_sequence_length
-    return {"image": jnp.zeros((batch, t, h, w, 3), jnp.uint8),
-            "natural_language_embedding": jnp.zeros((batch, t, 512), jnp.float32)}
+  if mode == "rewindow":  # a window of T zero frames
+    return models.dummy_observations(policy.config.model, batch)
   return policy.initial_state(batch)
-
-
-def observations(policy: SequencePolicy, batch: int, seed: int = 0):
-  rng = np.random.default_rng(seed)
-  h, w, _ = policy.image_shape
-  return {"image": jnp.asarray(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)),
-          "natural_language_embedding": jnp.asarray(rng.normal(size=(batch, 512)),
-                                                    jnp.float32)}
 
 
 def modes_agree(policy: SequencePolicy, steppers, steps: int) -> bool:
@@ -93,7 +82,7 @@ def modes_agree(policy: SequencePolicy, steppers, steps: int) -> bool:
     carry = initial_carry(policy, mode, 1)
     seq = []
     for i in range(steps):
-      tokens, carry = fn(policy.variables, carry, observations(policy, 1, seed=i))
+      tokens, carry = fn(policy.variables, carry, random_observation(policy, 1, seed=i))
       seq.append(np.asarray(tokens))
     outs[mode] = np.stack(seq)[policy.time_sequence_length - 1:]
   return all(np.array_equal(outs["cached"], v) for v in outs.values())
@@ -132,7 +121,8 @@ def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iter
       for batch in batches if mode == "cached" else compare_batches:
         try:
           t = time_mode(steppers[mode], policy.variables, initial_carry(policy, mode, batch),
-                        observations(policy, batch), warmup=3, iters=iters, budget_s=budget_s)
+                        random_observation(policy, batch), warmup=3, iters=iters,
+                        budget_s=budget_s)
         except Exception as e:  # pylint: disable=broad-except  (OOM at large batches)
           rows.append({"dtype": dtype, "mode": mode, "batch": batch, "error":
                        f"{type(e).__name__}: {str(e).splitlines()[0][:80]}",
@@ -161,7 +151,8 @@ def sim_rows(config_name: str, worlds: int, steps: int):
   policy = SequencePolicy(config, variables)
   tasks = suites.BACKGROUND_TASKS
   h, w, _ = policy.image_shape
-  emb = np.random.default_rng(0).normal(size=(len(unique_instructions(tasks)), 512))
+  emb = np.random.default_rng(0).normal(
+      size=(len(unique_instructions(tasks)), specs.EMBEDDING_SIZE))
   env = ClassroomEnv(tasks, worlds, EnvConfig(height=h, width=w),
                      embeddings=emb.astype(np.float32))
   rows = []

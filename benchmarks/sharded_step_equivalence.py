@@ -20,7 +20,7 @@ import optax
 from absl import flags
 from jax.sharding import Mesh
 
-from robotics_transformer import cli, configs, models
+from robotics_transformer import cli, configs, models, specs
 from robotics_transformer.sequence_agent import sequence_agent as sa
 from robotics_transformer.train_lib import sharding
 
@@ -32,12 +32,9 @@ def make_batch(network, model_config, batch_size: int, seed: int = 0) -> dict:
   t = model_config.time_sequence_length
   actions = {k: np.asarray(v) for k, v in models.dummy_actions(network, batch_size, t).items()}
   actions["world_vector"] = rng.uniform(-1, 1, (batch_size, t, 3)).astype(np.float32)
+  obs_spec = specs.rt1_observation_spec(model_config.image_height, model_config.image_width)
   return {
-      "observation": {
-          "image": rng.integers(0, 256, (batch_size, t, model_config.image_height,
-                                         model_config.image_width, 3), dtype=np.uint8),
-          "natural_language_embedding": rng.normal(size=(batch_size, t, 512)).astype(np.float32),
-      },
+      "observation": specs.random_values(obs_spec, (batch_size, t), rng),
       "action": actions,
       "pad_mask": np.ones((batch_size, t), bool),
       "loss_mask": np.ones((batch_size,), np.float32),

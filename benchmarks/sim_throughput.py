@@ -36,7 +36,7 @@ import numpy as np
 from absl import flags
 from tqdm import tqdm
 
-from robotics_transformer import cli
+from robotics_transformer import cli, specs
 from robotics_transformer.sim import robot as robot_lib
 from robotics_transformer.sim import suites
 from robotics_transformer.sim.env import ClassroomEnv, EnvConfig
@@ -85,7 +85,7 @@ def _timed(fn, *args, repeats: int) -> tuple[float, list[float]]:
 
 def measure(num_worlds: int, height: int, width: int, args: flags.FlagValues) -> dict:
   tasks = suites.seen_tasks()
-  embeddings = np.zeros((len(unique_instructions(tasks)), 512), np.float32)
+  embeddings = np.zeros((len(unique_instructions(tasks)), specs.EMBEDDING_SIZE), np.float32)
   env = ClassroomEnv(tasks, num_worlds, EnvConfig(height=height, width=width),
                      embeddings=embeddings)
   task_ids = jnp.asarray(np.random.default_rng(0).integers(0, len(tasks), num_worlds),

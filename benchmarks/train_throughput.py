@@ -57,7 +57,7 @@ import numpy as np
 from absl import flags
 from jax.sharding import Mesh
 
-from robotics_transformer import cli, configs, models
+from robotics_transformer import cli, configs, models, specs
 from robotics_transformer.configs import ablations
 from robotics_transformer.configs.training import optimizer_config
 from robotics_transformer.sequence_agent import sequence_agent as agent_lib
@@ -102,11 +102,9 @@ def synthetic_batch(network, model_cfg, batch: int, rng: np.random.Generator) ->
     else:
       actions[key] = rng.uniform(spec.minimum, spec.maximum,
                                  (batch, t, *spec.shape)).astype(np.float32)
+  obs_spec = specs.rt1_observation_spec(model_cfg.image_height, model_cfg.image_width)
   batch_dict = {
-      "observation": {
-          "image": rng.integers(0, 256, (batch, t, model_cfg.image_height,
-                                         model_cfg.image_width, 3), dtype=np.uint8),
-          "natural_language_embedding": rng.normal(size=(batch, t, 512)).astype(np.float32)},
+      "observation": specs.random_values(obs_spec, (batch, t), rng),
       "action": actions,
       "pad_mask": np.ones((batch, t), bool),
       "loss_mask": np.ones((batch,), np.float32),

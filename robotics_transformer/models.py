@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from robotics_transformer import baselines
+from robotics_transformer import baselines, specs
 from robotics_transformer.transformer_network import TransformerNetwork
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -42,14 +42,12 @@ def build_network(model_config: ml_collections.ConfigDict, **overrides) -> nn.Mo
 
 def dummy_observations(model_config: ml_collections.ConfigDict, batch_size: int = 1,
                        time_steps: int | None = None) -> dict[str, jax.Array]:
-  """Zero observations of the config's shapes: [B, T, ...] (or [B, ...] with time_steps=0)."""
+  """Zero observations of the config's ``specs.rt1_observation_spec``: [B, T, ...] (or
+  [B, ...] with time_steps=0)."""
   lead = (batch_size,) if time_steps == 0 else (
       batch_size, time_steps or model_config.time_sequence_length)
-  return {
-      "image": jnp.zeros(lead + (model_config.image_height, model_config.image_width, 3),
-                         jnp.uint8),
-      "natural_language_embedding": jnp.zeros(lead + (512,), jnp.float32),
-  }
+  spec = specs.rt1_observation_spec(model_config.image_height, model_config.image_width)
+  return {key: jnp.asarray(value) for key, value in specs.zero_values(spec, lead).items()}
 
 
 def dummy_actions(network: TransformerNetwork, batch_size: int, time_steps: int

@@ -45,6 +45,10 @@ from robotics_transformer.transformer import Transformer
 
 NetworkState = dict[str, jax.Array]
 
+# What the network reads: any image size (it resizes) and any embedding width (its FiLM
+# layers take the width of their input); uint8 or float images.
+NETWORK_OBSERVATION_SPEC = specs_lib.rt1_observation_spec(None, None, None)
+
 
 class Window(NamedTuple):
   """The inference window with one new frame in it (``advance_window``).
@@ -274,18 +278,6 @@ class TransformerNetwork(nn.Module):
         feed_forward_type=self.feed_forward_type, remat_layers=self.remat_layers,
         dtype=self.dtype)
 
-  def _check_observation(self, observations: Mapping[str, jax.Array], lead: int) -> None:
-    for key in ("image", "natural_language_embedding"):
-      if key not in observations:
-        raise KeyError(f"observations is missing {key!r}; got keys {sorted(observations)}")
-    image, context = observations["image"], observations["natural_language_embedding"]
-    if image.ndim != lead + 3 or image.shape[-1] != 3:
-      raise ValueError(f"observations['image']: expected {lead} leading dims + [H, W, 3], "
-                       f"got shape {image.shape}")
-    if context.ndim != lead + 1 or context.shape[:lead] != image.shape[:lead]:
-      raise ValueError(f"observations['natural_language_embedding']: expected shape "
-                       f"{image.shape[:lead]} + [D], got {context.shape}")
-
   def _tokenize_images(self, images: jax.Array, context: jax.Array, train: bool) -> jax.Array:
     """uint8/float images [B, T, H, W, 3], context [B, T, D] -> tokens [B, T, N, C]."""
     images = preprocessors.convert_dtype_and_crop_images(
@@ -330,7 +322,8 @@ class TransformerNetwork(nn.Module):
     window: -> (outputs [B, T * (N + A), vocab] at every position, the attention scores or
     None (``return_attention_scores``), the action labels [B, T, A]).
     """
-    self._check_observation(observations, lead=2)
+    specs_lib.check_observation(observations, NETWORK_OBSERVATION_SPEC, 2,
+                                where="observations", check_dtypes=False)
     images = observations["image"]
     b, t = images.shape[:2]
     if t != self.time_sequence_length:
@@ -376,7 +369,8 @@ class TransformerNetwork(nn.Module):
     """Checks ``observation`` (``image`` [B, H, W, 3], ``natural_language_embedding``
     [B, D]), encodes its frame and puts the tokens into ``state``'s window
     (``advance_window``)."""
-    self._check_observation(observation, lead=1)
+    specs_lib.check_observation(observation, NETWORK_OBSERVATION_SPEC, 1,
+                                where="observations", check_dtypes=False)
     new_tokens = self._tokenize_images(observation["image"][:, None],
                                        observation["natural_language_embedding"][:, None],
                                        train=False)  # [B, 1, N, C]

@@ -52,8 +52,8 @@ import optax
 
 from robotics_transformer.sequence_agent import train_state as train_state_lib
 from robotics_transformer.sequence_agent.train_state import Schedule, TrainState
+from robotics_transformer.specs import Batch
 
-Batch = Mapping[str, Any]
 Metrics = dict[str, jax.Array]
 
 

@@ -20,20 +20,17 @@ images when the simulator renders at a size other than the policy's.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from robotics_transformer import models, specs
+from robotics_transformer.specs import Actions, Observation, PolicyFn
 from robotics_transformer.transformer_network import NetworkState, TransformerNetwork
-
-Observation = Mapping[str, jax.Array]
-Actions = dict[str, jax.Array]
-PolicyFn = Callable[[Any, Observation, jax.Array], tuple[Actions, Any]]
-EMBEDDING_DIM = 512
 
 
 def resize_images(images: jax.Array, height: int, width: int) -> jax.Array:
@@ -86,7 +83,8 @@ class SequencePolicy:
     dtype: computation dtype override, ``"float32"`` or ``"bfloat16"`` (None: the config's).
 
   Attributes:
-    config, variables, network, image_shape ((H, W, 3) the policy expects).
+    config, variables, network, image_shape ((H, W, 3) the policy expects),
+    observation_spec (``specs.rt1_observation_spec`` at ``image_shape``).
     action_spec: the action spec the network decodes into, every action is clipped to: the
       released RT-1 spec (``specs.rt1_action_spec``), with ``world_vector`` in
       [-bound, bound] where the model sets ``world_vector_bound`` (RT-1-X: 2, as the released
@@ -111,6 +109,7 @@ class SequencePolicy:
     check_variables(self.network, config, variables)
     self.variables = jax.device_put(variables)
     self.image_shape = (int(config.model.image_height), int(config.model.image_width), 3)
+    self.observation_spec = specs.rt1_observation_spec(*self.image_shape[:2])
     self.action_spec = self.network.action_tokenizer.action_spec
     self._jit_apply = jax.jit(self.apply)
 
@@ -125,24 +124,14 @@ class SequencePolicy:
     return self.network.initial_state(batch_size)
 
   def check_observation(self, observation: Observation, batch_size: int | None = None) -> None:
-    """Raises a ValueError/KeyError naming the problem if ``observation`` is not a batch of
-    uint8 images of ``image_shape`` and 512-d embeddings."""
-    for key in ("image", "natural_language_embedding"):
-      if key not in observation:
-        raise KeyError(f"observation is missing {key!r}; got keys {sorted(observation)}")
-    image, embedding = observation["image"], observation["natural_language_embedding"]
-    if image.ndim != 4 or tuple(image.shape[1:]) != self.image_shape:
-      raise ValueError(
-          f"observation['image']: expected [B, {', '.join(map(str, self.image_shape))}] "
-          f"(the policy's image size), got {tuple(image.shape)}; resize first "
-          "(resize_images, or policy_fn(image_size=...))")
-    if image.dtype != jnp.uint8:
-      raise ValueError(f"observation['image']: expected uint8, got {image.dtype}")
-    if embedding.shape != (image.shape[0], EMBEDDING_DIM):
-      raise ValueError(f"observation['natural_language_embedding']: expected "
-                       f"[{image.shape[0]}, {EMBEDDING_DIM}], got {tuple(embedding.shape)}")
-    if batch_size is not None and image.shape[0] != batch_size:
-      raise ValueError(f"observation has batch {image.shape[0]}, the state has {batch_size}")
+    """Raises a ValueError/KeyError naming the problem if ``observation`` is not a batch [B]
+    of ``observation_spec`` (uint8 images of ``image_shape``, 512-d embeddings)."""
+    hint = (" (the policy's image size; resize first: resize_images, or "
+            "policy_fn(image_size=...))")
+    (batch,) = specs.check_observation(observation, self.observation_spec, 1,
+                                       hints={"image": hint})
+    if batch_size is not None and batch != batch_size:
+      raise ValueError(f"observation has batch {batch}, the state has {batch_size}")
 
   def apply(self, variables: Mapping[str, Any], state: NetworkState, observation: Observation
             ) -> tuple[Actions, NetworkState, dict[str, jax.Array]]:
@@ -192,6 +181,16 @@ class SequencePolicy:
       return actions, new_state
 
     return fn
+
+
+def random_observation(policy: SequencePolicy, batch: int = 1, seed: int = 0
+                       ) -> dict[str, jax.Array]:
+  """A random observation batch [``batch``] of ``specs.rt1_observation_spec`` at the policy's
+  ``image_shape`` (``specs.random_values``: uniform uint8 images, standard-normal embeddings)
+  from ``seed``."""
+  spec = specs.rt1_observation_spec(*policy.image_shape[:2])
+  values = specs.random_values(spec, (batch,), np.random.default_rng(seed))
+  return {key: jnp.asarray(value) for key, value in values.items()}
 
 
 def load_policy(path_or_workdir: str | os.PathLike, step: int | str | None = None,

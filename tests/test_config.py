@@ -24,3 +24,22 @@ def test_dataset_config_and_overrides():
   assert cfg.datasets.kuka.weight == 0.5 and cfg.datasets.kuka.data_dir is None
   embedded = ml_collections.ConfigDict({"data": cfg})
   assert embedded.data.datasets.kuka.key_map.image == "steps/observation/image"
+
+
+def test_importing_the_data_config_does_not_load_tfds():
+  import subprocess
+  import sys
+  code = ("import sys; import robotics_transformer.data.config; "
+          "print('tensorflow_datasets' in sys.modules)")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+  assert out.stdout.strip() == "False"
+
+
+def test_fractal_name_and_version_are_tfds_catalogs():
+  # The dataset the default config names is TFDS's catalogued fractal builder (its name and
+  # version), where TFDS is installed.
+  import pytest
+  tfds = pytest.importorskip("tensorflow_datasets")
+  builder = tfds.builder_cls("fractal20220817_data")
+  name, version = config.get_config().datasets.fractal.dataset.split(":")
+  assert (builder.name, str(builder.VERSION)) == (name, version)

@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 
+from robotics_transformer import specs
 from robotics_transformer.data import config as config_lib
 from robotics_transformer.data import pipeline, sources, synthetic
 
@@ -101,6 +102,16 @@ def _batches(cfg, count, state=None):
 def _assert_same(xs, ys):
   for x, y in zip(xs, ys):
     jax.tree_util.tree_map(np.testing.assert_array_equal, x, y)
+
+
+def test_batches_follow_the_batch_contract(folder):
+  """Every batch is a specs.Batch of the configured size: [B, T] frames of the config's images
+  and 512-d embeddings, the released actions, pad_mask [B, T], loss_mask [B]."""
+  cfg = _config(folder)
+  batches, _ = _batches(cfg, 2)
+  for batch in batches:
+    assert specs.check_batch(batch, specs.rt1_observation_spec(*SHAPE[:2]),
+                             specs.rt1_action_spec()) == (4, 6)
 
 
 def test_deterministic_given_the_seed(folder):

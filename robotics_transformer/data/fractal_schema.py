@@ -7,17 +7,22 @@ public dataset (see ``shared/reference/rlds_fractal.md``); the image shape is a 
 small test sets and small-image simulator demos use the same schema.
 
 This module only describes the schema; :mod:`robotics_transformer.data.rlds_writer` writes it
-and the input pipeline reads and validates against it.
+and the input pipeline reads and validates against it. Only the feature builders import TFDS,
+so the constants (read by the data config, the simulator and the adapters) come without it.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
-import tensorflow_datasets as tfds
 
 from robotics_transformer import specs
+
+if TYPE_CHECKING:
+  import tensorflow_datasets as tfds
 
 FRACTAL_NAME = "fractal20220817_data"
 FRACTAL_VERSION = "0.1.0"
@@ -38,7 +43,7 @@ ROBOT_STATE_SHAPES: Mapping[str, tuple[int, ...]] = {
     "workspace_bounds": (3, 3),
 }
 
-EMBEDDING_SIZE = 512
+EMBEDDING_SIZE = specs.EMBEDDING_SIZE
 
 # Action keys with their shapes and dtypes: exactly the released RT-1 action spec.
 ACTION_SHAPES: Mapping[str, tuple[int, ...]] = {
@@ -57,6 +62,11 @@ STEP_FLAG_KEYS: tuple[str, ...] = ("is_first", "is_last", "is_terminal")
 IMAGE_ENCODINGS: tuple[str, ...] = ("jpeg", "png")
 
 
+def _tfds():
+  """The ``tensorflow_datasets`` module, imported when a feature is first built."""
+  return importlib.import_module("tensorflow_datasets")
+
+
 def check_image_shape(image_shape: tuple[int, ...]) -> tuple[int, int, int]:
   """Returns ``image_shape`` as a tuple (H, W, 3); raises ValueError when it is not one."""
   shape = tuple(int(d) for d in image_shape)
@@ -68,6 +78,7 @@ def check_image_shape(image_shape: tuple[int, ...]) -> tuple[int, int, int]:
 def observation_features(image_shape: tuple[int, int, int] = FRACTAL_IMAGE_SHAPE,
                          image_encoding: str = "jpeg") -> tfds.features.FeaturesDict:
   """The per-step ``observation`` features of fractal."""
+  tfds = _tfds()
   image_shape = check_image_shape(image_shape)
   if image_encoding not in IMAGE_ENCODINGS:
     raise ValueError(
@@ -88,6 +99,7 @@ def observation_features(image_shape: tuple[int, int, int] = FRACTAL_IMAGE_SHAPE
 
 def action_features() -> tfds.features.FeaturesDict:
   """The per-step ``action`` features (the released RT-1 action spec)."""
+  tfds = _tfds()
   return tfds.features.FeaturesDict({
       key: tfds.features.Tensor(shape=ACTION_SHAPES[key], dtype=ACTION_DTYPES[key])
       for key in ACTION_SHAPES})
@@ -95,6 +107,7 @@ def action_features() -> tfds.features.FeaturesDict:
 
 def episode_metadata_features() -> dict[str, tfds.features.FeaturesDict]:
   """The episode-level ``aspects`` and ``attributes`` features."""
+  tfds = _tfds()
   attributes: dict[str, tfds.features.FeatureConnector] = {}
   for key in ATTRIBUTE_KEYS:
     attributes[key] = tfds.features.Scalar(dtype=np.int64)
@@ -117,6 +130,7 @@ def fractal_features(image_shape: tuple[int, int, int] = FRACTAL_IMAGE_SHAPE,
   Returns:
     ``FeaturesDict({"steps": Dataset({...}), "aspects": ..., "attributes": ...})``.
   """
+  tfds = _tfds()
   step = {
       "observation": observation_features(image_shape, image_encoding),
       "action": action_features(),

@@ -9,7 +9,7 @@ mixture, per-window augmentation, numpy batches (:mod:`~robotics_transformer.dat
 arrays sharded along ``batch_axis`` (``jax.make_array_from_process_local_data``) -> a queue of
 ``prefetch_batches``.
 
-Batches follow the "Training batches" format of docs/conventions.md::
+Batches are ``specs.Batch`` (checked by ``specs.check_batch``)::
 
     {"observation": {"image": uint8[B, T, H, W, 3], "natural_language_embedding": f32[B, T, 512]},
      "action": {key: [B, T, dim]}, "pad_mask": bool[B, T], "loss_mask": f32[B]}

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from robotics_transformer import specs
-from robotics_transformer.sequence_agent.sequence_policy import PolicyFn, SequencePolicy
+from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
 from robotics_transformer.sim.env import ClassroomEnv, EnvState
 
 InitFn = Callable[[Any, EnvState, jax.Array], Any]
@@ -52,7 +52,7 @@ def policy_agent(policy: SequencePolicy, image_size: tuple[int, int],
                act)
 
 
-def policy_fn_agent(policy_fn: PolicyFn, initial_state: Callable[[int], Any],
+def policy_fn_agent(policy_fn: specs.PolicyFn, initial_state: Callable[[int], Any],
                     name: str = "policy") -> Agent:
   """Any policy in the simulator interface ``policy_fn(state, observation, rng)``;
   ``initial_state(num_worlds)`` gives its state at an episode start."""

@@ -13,16 +13,7 @@ import time
 import jax
 import numpy as np
 
-from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
-
-
-def random_observation(policy: SequencePolicy, batch: int = 1) -> dict:
-  """A fixed random observation of the policy's input shapes (uint8 image, f32 embedding)."""
-  h, w, _ = policy.image_shape
-  rng = np.random.default_rng(0)
-  return {"image": jax.numpy.asarray(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)),
-          "natural_language_embedding": jax.numpy.asarray(rng.normal(size=(batch, 512)),
-                                                          jax.numpy.float32)}
+from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, random_observation
 
 
 def _logits(got_info: dict, want_info: dict) -> tuple[np.ndarray, np.ndarray] | str:
