@@ -1,24 +1,29 @@
-"""benchmarks/heterogeneous_data.py: domains, mixtures, evaluation plan and cache, Table 4."""
+"""experiments/heterogeneous_data.py and its script benchmarks/heterogeneous_data.py: domains,
+mixtures, their collection at a scale, the evaluation plan, the rows, Table 4, the flags."""
 
-import json
 import math
+import types
 
 import pytest
 
 from benchmark_loading import benchmark_module
+from episode_records import episode_records
 from robotics_transformer.evaluation import core as evaluation
+from robotics_transformer.experiments import heterogeneous_data as hd
+from robotics_transformer.experiments import row_training
+from robotics_transformer.sim import collect
 from robotics_transformer.sim.backgrounds import Background
 from robotics_transformer.sim.tasks import Skill
 
 
 @pytest.fixture(scope="module")
-def hd():
+def script():
   """The benchmark script, loaded from its file (benchmarks/ is not a package)."""
   with benchmark_module("heterogeneous_data") as module:
     yield module
 
 
-def test_domains_differ_in_tasks_visuals_and_action_convention(hd):
+def test_domains_differ_in_tasks_visuals_and_action_convention():
   a, b = hd.DOMAINS["a"].tasks(), hd.DOMAINS["b"].tasks()
   assert len(a) == len(b) == 6
   assert all(t.skill is Skill.PICK for t in a + b)
@@ -34,14 +39,14 @@ def test_domains_differ_in_tasks_visuals_and_action_convention(hd):
     hd.check_disjoint(clash)
 
 
-def test_unknown_object_is_refused(hd):
+def test_unknown_object_is_refused():
   import dataclasses
   bad = dataclasses.replace(hd.DOMAINS["b"], objects=("paper bowl",))
   with pytest.raises(ValueError, match=r"objects \['paper bowl'\] have no seen pick task"):
     bad.tasks()
 
 
-def test_mixtures(hd):
+def test_mixtures():
   dirs = {"a": "/demos/a", "b": "/demos/b"}
   only_a, both = (hd.mixture(m, dirs) for m in hd.MODELS)
   assert list(only_a) == ["classroom"] and only_a["classroom"].dataset == "/demos/a"
@@ -53,7 +58,7 @@ def test_mixtures(hd):
     hd.mixture(hd.MODELS[1], {"a": "/demos/a"})
 
 
-def test_eval_plan_has_each_domain_in_its_visuals(hd):
+def test_eval_plan_has_each_domain_in_its_visuals():
   plan = hd.eval_plan()
   assert sorted(plan) == ["domain_a", "domain_b"]
   assert plan["domain_a"]["all"] == hd.DOMAINS["a"].tasks()
@@ -61,10 +66,7 @@ def test_eval_plan_has_each_domain_in_its_visuals(hd):
 
 
 def _records(suite, successes, episodes):
-  return [{"suite": suite, "level": "all", "instruction": "pick x", "skill": "pick",
-           "success": i < successes, "mode": "success" if i < successes else
-           "timeout_no_progress", "length": 3, "truncated": False, "task_displacement": 0.0,
-           "other_displacement": 0.0} for i in range(episodes)]
+  return episode_records(suite, [i < successes for i in range(episodes)])
 
 
 def _wilson_cell(k, n, z=1.959963984540054):
@@ -74,15 +76,15 @@ def _wilson_cell(k, n, z=1.959963984540054):
   return f"{100 * p:.0f} [{100 * (centre - half):.0f}, {100 * (centre + half):.0f}] (n={n})"
 
 
-def test_markdown_is_table_4(hd):
+def test_markdown_is_table_4():
   rows = []
   for model, (ka, kb) in zip(hd.MODELS, [(2, 0), (1, 3)]):
     results = evaluation.summarize(model.name, _records("domain_a", ka, 8)
                                    + _records("domain_b", kb, 8), 35)
     offline = {"a": {"accuracy": 0.5, "cross_entropy": 2.0},
                "b": {"accuracy": 0.25 + 0.5 * len(model.domains) / 4}}
-    rows.append({"model": model.name, "data": model.data, "base": "tiny", "results": results,
-                 "offline": offline})
+    rows.append({"row": model.name, "data": model.data, "base": "tiny", "results": results,
+                 "held_out": offline})
   text = hd.markdown(rows, "#### header")
   lines = text.splitlines()
   assert lines[0] == "#### header"
@@ -98,26 +100,46 @@ def test_markdown_is_table_4(hd):
   assert "timeout_no_progress" in text          # the failure-mode table follows
 
 
-def test_evaluation_is_reused_only_for_the_same_plan(hd, tmp_path):
-  key = hd.eval_key(8, 0, None)
-  saved = evaluation.summarize("a_only", _records("domain_a", 2, 8), 35)
-  (tmp_path / "eval.json").write_text(json.dumps({"key": key, "result": saved.to_dict()}))
+def test_domains_are_collected_at_the_scale(tmp_path, monkeypatch):
+  # The small scale collects with its own worlds, intended labels and skill schedule; the
+  # domain gives the folder, the seed offset, the dataset name and the action convention.
+  calls = []
+  monkeypatch.setattr(collect, "collect_demos", lambda *a, **k: calls.append((a, k)))
+  hd.collect_domain(hd.DOMAINS["b"], str(tmp_path), row_training.SCALES["small"], 16, seed=3,
+                    progress=False)
+  (folder, tasks, episodes), options = calls[0]
+  assert folder == str(tmp_path / "demos_b") and tasks == hd.DOMAINS["b"].tasks()
+  assert episodes == 16
+  assert options == {"num_worlds": 512, "height": 128, "width": 160, "seed": 4,
+                     "labels": "intended", "schedule": "skills", "progress": False,
+                     "name": "kitchen_kuka_demos", "action_convention": "kuka"}
 
-  def no_env():
-    raise AssertionError("the cached evaluation should have been used")
 
-  got = hd.evaluate_cached("a_only", str(tmp_path), None, no_env, 8, 0, None, False)
-  assert got.suites["domain_a"]["rate"].successes == 2 and got.max_steps == 35
-  with pytest.raises(AssertionError, match="cached evaluation"):
-    hd.evaluate_cached("a_only", str(tmp_path), None, no_env, 8, 1, None, False)  # other seed
+def test_row_spec_holds_the_mixture_and_the_table_cells():
+  dirs = {"a": "/demos/a", "b": "/demos/b"}
+  spec = hd.row_spec(hd.MODELS[1], "/out", row_training.SCALES["cpu"], dirs, steps=7, seed=2)
+  assert spec.name == "a_plus_b" and spec.workdir == "/out/a_plus_b"
+  assert sorted(spec.config.data.datasets) == ["classroom", "kitchen_kuka"]
+  assert spec.config.train.num_train_steps == 7 and spec.config.train.seed == 2
+  assert spec.fields["data"] == hd.MODELS[1].data and spec.fields["base"] == "tiny"
+  assert spec.fields["mixture"]["kitchen_kuka"] == {"weight": 1.0, "adapter": "sim_kuka",
+                                                    "dataset": "/demos/b"}
 
 
-def test_cli_arguments(hd, capsys):
-  args = hd.parse_args(["--out=/tmp/x", "--models=a_plus_b", "--steps=3"])
+def test_table_metadata_names_no_model():
+  demos = {d: types.SimpleNamespace(episodes_written=5) for d in hd.DOMAINS}
+  meta = hd.table_metadata(demos, 12.0)
+  assert not set(meta) & {m.name for m in hd.MODELS}   # stored beside the models' rows
+  assert meta["domains"]["b"]["background"] == Background.NEW_KITCHEN.label
+  assert meta["domains"]["a"]["episodes_written"] == 5 and meta["collect_s"] == 12.0
+
+
+def test_cli_arguments(script, capsys):
+  args = script.parse_args(["--out=/tmp/x", "--models=a_plus_b", "--steps=3"])
   assert args.models == ["a_plus_b"] and args.steps == 3 and args.scale == "cpu"
   with pytest.raises(SystemExit):
-    hd.parse_args(["--out=/tmp/x", "--models=b_only"])
+    script.parse_args(["--out=/tmp/x", "--models=b_only"])
   assert "unknown ['b_only']" in capsys.readouterr().err
   with pytest.raises(SystemExit):
-    hd.parse_args(["--out=/tmp/x", "--episodes=-1"])
+    script.parse_args(["--out=/tmp/x", "--episodes=-1"])
   assert "--episodes=-1" in capsys.readouterr().err

@@ -97,3 +97,21 @@ def test_offline_metrics_weights_real_frames_of_non_final_windows(tmp_path):
   assert "cross_entropy" not in got                      # the fake network has no logits
   with pytest.raises(ValueError, match="datasets: expected at least one"):
     row_training.offline_metrics(policy, config, {})
+
+
+@pytest.mark.parametrize("scale,worlds", [("cpu", 8), ("small", 512)])
+def test_demos_are_collected_with_the_scales_settings(scale, worlds, monkeypatch):
+  from robotics_transformer.sim import collect
+  calls = []
+  monkeypatch.setattr(collect, "collect_demos", lambda *a, **k: calls.append((a, k)))
+  tasks = ["t1"]
+  row_training.collect_scale_demos("/out/demos", tasks, 48, row_training.SCALES[scale],
+                                   seed=2, name="x_demos")
+  s = row_training.SCALES[scale]
+  assert calls == [(("/out/demos", tasks, 48),
+                    {"num_worlds": worlds, "height": s.height, "width": s.width, "seed": 2,
+                     "labels": s.labels, "schedule": s.schedule, "progress": False,
+                     "name": "x_demos"})]
+  # The small scale: the GPU recipe's demos (expert's intended actions, skill-balanced).
+  assert (s.labels, s.schedule) == (("intended", "skills") if scale == "small"
+                                    else ("executed", "tasks"))

@@ -1,7 +1,7 @@
 """Training rows of the model-comparison benchmarks (``benchmarks/paper_table.py``,
-``benchmarks/heterogeneous_data.py``): the compute scales, the training config of one model row
-on a given dataset mixture, training (or resuming) a row and loading its policy, and the
-policy's action-token metrics on held-out demos.
+``benchmarks/heterogeneous_data.py``): the compute scales, the demos a scale collects, the
+training config of one model row on a given dataset mixture, training (or resuming) a row and
+loading its policy, and the policy's action-token metrics on held-out demos.
 
 Every row of a comparison trains with the same data, batch, steps and seed through
 ``train_lib.loop.train_and_evaluate``; only the model row (``configs/ablations.py``) and the
@@ -21,6 +21,8 @@ import ml_collections
 from robotics_transformer.configs import ablations
 from robotics_transformer.sequence_agent import sequence_agent as agent_lib
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, load_policy
+from robotics_transformer.sim import collect
+from robotics_transformer.sim.tasks import Task
 from robotics_transformer.train_lib import loop, sharding
 
 
@@ -66,6 +68,21 @@ SCALES = {
                    episodes=64, num_worlds=256, labels="intended", schedule="skills",
                    collect_worlds=512),
 }
+
+
+def collect_scale_demos(out_dir: str, tasks: Sequence[Task], num_demos: int, scale: Scale, *,
+                        seed: int, progress: bool = False, **options) -> collect.CollectResult:
+  """``sim.collect.collect_demos`` of ``num_demos`` episodes of ``tasks`` into ``out_dir`` at
+  ``scale``: its image size, action labels, task schedule and collection worlds
+  (``collect_worlds``, else ``num_worlds``); resumes a collection there.
+
+  Args:
+    options: further ``collect_demos`` arguments (e.g. ``name``, ``action_convention``).
+  """
+  return collect.collect_demos(
+      out_dir, tasks, num_demos, num_worlds=scale.collect_worlds or scale.num_worlds,
+      height=scale.height, width=scale.width, seed=seed, labels=scale.labels,
+      schedule=scale.schedule, progress=progress, **options)
 
 
 def training_config(model_row: str, scale: Scale,
