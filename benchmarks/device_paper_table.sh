@@ -3,9 +3,10 @@
 # minutes, through benchmarks/device_run.sh (which installs the carried site once per machine).
 # The table lives in /tmp/ptg: a rerun on the same warm machine reuses the demos and the rows
 # already evaluated, and resumes a row cut off mid-training from its last checkpoint (pass
-# --checkpoint_every). A fresh machine is seeded once from a carried .devsite/ptg/paper_table.json
-# (its rows are not evaluated again) and .devsite/warpcache.tgz (Warp's CUDA kernels, built in
-# ~2 min on first use otherwise). Every 15 s it copies the table, each row's metrics.jsonl and
+# --checkpoint_every). To seed a fresh machine, put an earlier run's paper_table.json in
+# /tmp/ptg (its rows are not evaluated again) and unpack an earlier $OUT/warpcache.tgz into
+# /tmp/warpcache (Warp's CUDA kernels, built in ~2 min on first use otherwise) in a call before
+# this one. Every 15 s it copies the table, each row's metrics.jsonl and
 # the log's tail to $OUT, so a call cut at its limit still brings back what was measured; at the
 # end it also returns the Warp kernel cache as $OUT/warpcache.tgz. Usage:
 #   bash benchmarks/device_paper_table.sh LIMIT_S --scale=small --rows=rt1,bcz,gato \
@@ -16,12 +17,6 @@ shift
 root=/tmp/ptg
 log=/tmp/ptg.log
 mkdir -p "$root" /tmp/warpcache
-if [ ! -f "$root/paper_table.json" ] && [ -f .devsite/ptg/paper_table.json ]; then
-  cp .devsite/ptg/paper_table.json "$root/"
-fi
-if [ -z "$(ls -A /tmp/warpcache)" ] && [ -f .devsite/warpcache.tgz ]; then
-  tar xzf .devsite/warpcache.tgz -C /tmp/warpcache
-fi
 copy_out() {
   cp "$root"/paper_table.* "$OUT"/ 2>/dev/null
   for metrics in "$root"/*/logs/metrics.jsonl; do
