@@ -34,7 +34,9 @@ BatchNorm statistics are threaded through the micro-batches in order.
 Metrics are ``{name: float32[2] = (total, count)}`` so they add up exactly over steps and
 eval batches; :func:`summarize` divides. Token metrics count the (b, t, token) targets with
 non-zero weight: ``cross_entropy`` (nats per token; token models only), ``accuracy`` (argmax == label), per time
-step ``accuracy/step_<t>`` and per action key ``accuracy/<key>``; plus ``loss`` (the optimised
+step ``accuracy/step_<t>``, per action key ``accuracy/<key>`` and ``bin_error/<key>`` (mean
+``|predicted token - label|`` in bins: exact-bin accuracy counts a one-bin miss as a miss; for
+``terminate_episode`` the distance between category indices); plus ``loss`` (the optimised
 loss), ``grad_norm`` (after zeroing), ``nonfinite_grads``, ``nonfinite_steps`` (summarised: the
 fraction of steps skipped) and ``learning_rate``.
 """
@@ -128,6 +130,8 @@ def token_metrics(outputs: Mapping[str, jax.Array], weights: jax.Array,
   num_tokens = labels.shape[-1]
   w = jnp.broadcast_to(weights[:, :, None], labels.shape)
   correct = (outputs["predicted_tokens"] == labels).astype(jnp.float32) * w
+  distance = jnp.abs(outputs["predicted_tokens"].astype(jnp.float32)
+                     - labels.astype(jnp.float32)) * w
   metrics = {"accuracy": _pair(jnp.sum(correct), jnp.sum(w))}
   if "action_logits" in outputs:  # Token models; continuous-action heads have no logits.
     logits = outputs["action_logits"].astype(jnp.float32)  # [B, T, A, V]
@@ -139,6 +143,7 @@ def token_metrics(outputs: Mapping[str, jax.Array], weights: jax.Array,
     if sl.stop > num_tokens:
       raise ValueError(f"token slice of {key!r} ({sl}) exceeds the {num_tokens} action tokens")
     metrics[f"accuracy/{key}"] = _pair(jnp.sum(correct[..., sl]), jnp.sum(w[..., sl]))
+    metrics[f"bin_error/{key}"] = _pair(jnp.sum(distance[..., sl]), jnp.sum(w[..., sl]))
   return metrics
 
 

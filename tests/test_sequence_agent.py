@@ -238,6 +238,10 @@ def test_token_metrics_against_loops():
   for key, sl in slices.items():
     np.testing.assert_allclose(got[f"accuracy/{key}"],
                                accuracy(lambda j, k, sl=sl: sl.start <= k < sl.stop))
+  for key, sl in slices.items():  # mean |predicted - label| in bins, weighted targets only
+    misses = [abs(int(predicted[i, j, k]) - int(labels[i, j, k])) for i in range(b)
+              for j in range(t) for k in range(sl.start, sl.stop) if weights[i, j]]
+    np.testing.assert_allclose(got[f"bin_error/{key}"], np.mean(misses), rtol=1e-6)
   log_z = np.log(np.sum(np.exp(logits.astype(np.float64)), -1))
   ce = [log_z[i, j, k] - logits[i, j, k, labels[i, j, k]] for i in range(b) for j in range(t)
         for k in range(a) if weights[i, j]]

@@ -156,8 +156,10 @@ def train_model(config: ml_collections.ConfigDict, workdir: str, *,
 
 def offline_metrics(policy: SequencePolicy, config: ml_collections.ConfigDict,
                     datasets: Mapping[str, ml_collections.ConfigDict]) -> dict[str, float]:
-  """The network's action-token ``accuracy`` and ``cross_entropy`` (inference mode, the
-  training loop's offline evaluation) over one pass of the eval splits of ``datasets``.
+  """The network's action-token ``accuracy``, ``cross_entropy`` and ``bin_error/world_vector``
+  (mean distance in bins of the predicted arm-translation tokens to the labels; the reach's
+  precision, which exact-bin accuracy hides) in inference mode (the training loop's offline
+  evaluation) over one pass of the eval splits of ``datasets``.
 
   Args:
     policy: the trained policy (its network and variables are used).
@@ -173,4 +175,5 @@ def offline_metrics(policy: SequencePolicy, config: ml_collections.ConfigDict,
   eval_step = jax.jit(functools.partial(agent_lib.eval_step, policy.network))
   metrics = loop.evaluate_offline(eval_step, policy.variables, eval_config,
                                   sharding.make_mesh())
-  return {k: metrics[k] for k in ("accuracy", "cross_entropy") if k in metrics}
+  return {k: metrics[k] for k in ("accuracy", "cross_entropy", "bin_error/world_vector")
+          if k in metrics}
