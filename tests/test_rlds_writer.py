@@ -73,7 +73,7 @@ def _tf_reference_shard(path, episodes, metadata, image_shape, image_encoding):
   with tf.io.TFRecordWriter(os.fspath(path)) as file_writer:
     for steps in episodes:
       example = {"steps": rlds_writer.validate_episode_steps(steps, image_shape),
-                 **rlds_writer._validate_metadata(metadata)}  # pylint: disable=protected-access
+                 **rlds_writer.validate_episode_metadata(metadata)}
       file_writer.write(serializer.serialize_example(features.encode_example(example)))
 
 

@@ -70,8 +70,8 @@ from robotics_transformer.data.fractal_schema import fractal_features
 
 __all__ = [
     "FractalRLDSWriter", "fractal_features", "default_episode_metadata", "zero_robot_state",
-    "validate_episode_steps", "STATE_FILENAME", "EpisodeSerializer", "write_shard",
-    "shard_template", "write_dataset_info",
+    "validate_episode_steps", "validate_episode_metadata", "STATE_FILENAME", "EpisodeSerializer",
+    "write_shard", "shard_template", "write_dataset_info",
 ]
 
 STATE_FILENAME = "rlds_writer_state.json"
@@ -197,7 +197,15 @@ def validate_episode_steps(steps: Mapping[str, Any],
   return out
 
 
-def _validate_metadata(metadata: Mapping[str, Any] | None) -> dict[str, dict[str, Any]]:
+def validate_episode_metadata(metadata: Mapping[str, Any] | None
+                              ) -> dict[str, dict[str, Any]]:
+  """Checks one episode's ``episode_metadata`` (any subset of the fractal schema's fields).
+
+  Returns every field of :func:`default_episode_metadata`, the given values in place of the
+  defaults. Raises KeyError naming an unknown group or field, and TypeError naming a group
+  that is not a dict or a field whose value is not a str (``*_name``), a bool (``aspects``)
+  or an int (the other ``attributes``).
+  """
   full = default_episode_metadata()
   if metadata is None:
     return full
@@ -370,7 +378,7 @@ class FractalRLDSWriter:
       raise ValueError(f"key: episode {key!r} was already written to {self._dir}")
     try:
       example = {"steps": validate_episode_steps(steps, self._image_shape),
-                 **_validate_metadata(episode_metadata)}
+                 **validate_episode_metadata(episode_metadata)}
     except (KeyError, ValueError, TypeError) as e:
       raise type(e)(f"episode {key!r}: {e.args[0]}") from None
     self._pending.append((key, self._serialize(example)))
