@@ -8,6 +8,10 @@ percentages).
   interval of that mean with the stratified design's effective sample size
   ``n_eff = 1 / sum_s (w_s^2 / n_s)`` (with equal episodes per skill this is the total
   episode count, and the interval is the pooled Wilson interval).
+
+A contracts-floor module (docs/conventions.md, "Layers"): the simulator's expert check, the
+evaluation and the training curves all report these intervals, and the simulator sits below
+the evaluation.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ import jax
 import numpy as np
 import pytest
 
-from robotics_transformer.evaluation import agents, core, episode_video, stats
+from robotics_transformer import stats
+from robotics_transformer.evaluation import agents, core, episode_video
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
 from robotics_transformer.sim import suites as suites_lib
 from robotics_transformer.sim.env import ClassroomEnv, EnvConfig

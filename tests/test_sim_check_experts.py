@@ -1,13 +1,13 @@
-"""The expert checker's confidence interval: the one Wilson interval of evaluation.stats, with
-values computed by hand."""
+"""The expert checker's confidence interval: the one Wilson interval (robotics_transformer.stats),
+with values computed by hand."""
 
 import pytest
 
-from robotics_transformer.evaluation import stats
+from robotics_transformer import stats
 from robotics_transformer.sim import check_experts
 
 
-def test_uses_the_evaluation_wilson_interval():
+def test_uses_the_one_wilson_interval():
   assert check_experts.wilson_interval is stats.wilson_interval
 
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from robotics_transformer.evaluation import stats
+from robotics_transformer import stats
 
 
 def _wilson_by_root_finding(k, n, z=stats.Z_95):

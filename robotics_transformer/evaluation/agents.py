@@ -23,7 +23,9 @@ from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
 from robotics_transformer.sim.env import ClassroomEnv, EnvState
 
 InitFn = Callable[[Any, EnvState, jax.Array], Any]
-ActFn = Callable[[Any, Any, EnvState, jax.Array], tuple[dict[str, jax.Array], Any]]
+# ``act(params, agent_state, env_state, rng)``; with ``params`` bound it is the act function
+# the rollout drives (``sim.rollout.ActFn``).
+AgentActFn = Callable[[Any, Any, EnvState, jax.Array], tuple[dict[str, jax.Array], Any]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +34,7 @@ class Agent:
   name: str
   params: Any
   init: InitFn
-  act: ActFn
+  act: AgentActFn
 
 
 def _num_worlds(env_state: EnvState) -> int:

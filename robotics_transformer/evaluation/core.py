@@ -22,7 +22,7 @@ import numpy as np
 
 from robotics_transformer.evaluation import agents as agents_lib
 from robotics_transformer.evaluation import episode_video
-from robotics_transformer.evaluation import stats
+from robotics_transformer import stats
 from robotics_transformer.evaluation.outcomes import FAILURE_MODES
 from robotics_transformer.evaluation.runner import EpisodeRunner, episode_steps
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy

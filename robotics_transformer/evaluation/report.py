@@ -12,7 +12,7 @@ import numpy as np
 
 from robotics_transformer.evaluation.core import EvaluationResults
 from robotics_transformer.evaluation.outcomes import FAILURE_MODES
-from robotics_transformer.evaluation.stats import Rate
+from robotics_transformer.stats import Rate
 
 SUITE_TITLES = {"seen": "Seen Tasks", "unseen": "Unseen Tasks", "distractors": "Distractors",
                 "backgrounds": "Backgrounds"}

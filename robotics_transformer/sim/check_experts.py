@@ -22,7 +22,7 @@ import tqdm
 from absl import flags
 
 from robotics_transformer import cli
-from robotics_transformer.evaluation.stats import wilson_interval
+from robotics_transformer.stats import wilson_interval
 from robotics_transformer.sim import suites as suites_lib
 from robotics_transformer.sim.env import ClassroomEnv, EnvConfig
 from robotics_transformer.sim.experts import ScriptedExpert

@@ -21,7 +21,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-EMBEDDING_DIM = 512
+from robotics_transformer.specs import EMBEDDING_SIZE
 
 
 @runtime_checkable
@@ -103,13 +103,13 @@ class EmbeddingCache:
     missing = [s for s in dict.fromkeys(instructions) if s not in self._vectors]
     if missing:
       vectors = np.asarray(self.encoder.encode(missing), np.float32)
-      if vectors.shape != (len(missing), EMBEDDING_DIM) or not np.all(np.isfinite(vectors)):
+      if vectors.shape != (len(missing), EMBEDDING_SIZE) or not np.all(np.isfinite(vectors)):
         raise ValueError(f"encoder {self.encoder.name!r}: expected finite "
-                         f"[{len(missing)}, {EMBEDDING_DIM}] embeddings, got {vectors.shape}")
+                         f"[{len(missing)}, {EMBEDDING_SIZE}] embeddings, got {vectors.shape}")
       self._vectors.update(zip(missing, vectors))
       self._save()
     return np.stack([self._vectors[s] for s in instructions]) if instructions else np.zeros(
-        (0, EMBEDDING_DIM), np.float32)
+        (0, EMBEDDING_SIZE), np.float32)
 
   def _save(self) -> None:
     if not self._path:

@@ -49,6 +49,7 @@ from robotics_transformer.sim.randomize import EpisodeSetup, SceneSampler
 from robotics_transformer.sim.render import HeadCamera, background_axes
 from robotics_transformer.sim.success import skill_success
 from robotics_transformer.sim.tasks import Task, task_table, unique_instructions
+from robotics_transformer.specs import EMBEDDING_SIZE
 
 GRAVITY = 9.81
 
@@ -175,9 +176,9 @@ class ClassroomEnv:
         encoder = USEMultilingualEncoder()
       embeddings = EmbeddingCache(encoder).table(self.instructions)
     embeddings = np.asarray(embeddings, np.float32)
-    if embeddings.shape != (len(self.instructions), 512):
-      raise ValueError(f"embeddings: expected shape ({len(self.instructions)}, 512), got "
-                       f"{embeddings.shape}")
+    if embeddings.shape != (len(self.instructions), EMBEDDING_SIZE):
+      raise ValueError(f"embeddings: expected shape ({len(self.instructions)}, "
+                       f"{EMBEDDING_SIZE}), got {embeddings.shape}")
     self.embeddings = jnp.asarray(embeddings)
     self.encoder_name = encoder.name if encoder is not None else "precomputed"
     self._park_force = jnp.asarray(self.index.object_mass * GRAVITY, jnp.float32)

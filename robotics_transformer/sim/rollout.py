@@ -1,8 +1,9 @@
 """Episodes as one ``jax.lax.scan``: a policy (or the scripted expert) drives the env.
 
-An *agent* here is ``act(agent_state, env_state, rng) -> (action, agent_state)``; a policy
-in the project's interface, ``policy_fn(policy_state, observation, rng) -> (action,
-policy_state)``, becomes one with :func:`from_policy_fn` (it sees only the observation).
+An agent is driven here by its act function (:data:`ActFn`), ``act(agent_state, env_state,
+rng) -> (action, agent_state)``; a policy in the project's interface (``specs.PolicyFn``),
+``policy_fn(policy_state, observation, rng) -> (action, policy_state)``, becomes one with
+:func:`from_policy_fn` (it sees only the observation).
 
 :func:`rollout` returns the trajectory with a leading time axis: at step t the observation
 the agent saw, the action it took and ``active[t]`` (False once the world's episode has
@@ -19,20 +20,21 @@ import jax
 import jax.numpy as jnp
 
 from robotics_transformer.sim.env import ClassroomEnv, EnvState
+from robotics_transformer.specs import PolicyFn
 
-Agent = Callable[[Any, EnvState, jnp.ndarray], tuple[dict[str, jnp.ndarray], Any]]
-PolicyFn = Callable[[Any, dict[str, jnp.ndarray], jnp.ndarray],
-                    tuple[dict[str, jnp.ndarray], Any]]
+# An agent's act function, ``act(agent_state, env_state, rng) -> (action, agent_state)``: what
+# drives the env here (evaluation.agents.Agent.act with its params bound is one).
+ActFn = Callable[[Any, EnvState, jnp.ndarray], tuple[dict[str, jnp.ndarray], Any]]
 
 
-def from_policy_fn(policy_fn: PolicyFn) -> Agent:
+def from_policy_fn(policy_fn: PolicyFn) -> ActFn:
   """Wraps a policy that reads only ``env_state.observation``."""
   def act(policy_state, env_state: EnvState, rng):
     return policy_fn(policy_state, env_state.observation, rng)
   return act
 
 
-def rollout(env: ClassroomEnv, act: Agent, agent_state: Any, env_state: EnvState,
+def rollout(env: ClassroomEnv, act: ActFn, agent_state: Any, env_state: EnvState,
             rng: jnp.ndarray, num_steps: int, record_images: bool = True,
             record: Callable[[EnvState], dict[str, jnp.ndarray]] | None = None,
             stop_when_done: bool = False,

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from robotics_transformer.evaluation import stats
+from robotics_transformer import stats
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:
