@@ -191,3 +191,32 @@ def test_labels_are_part_of_the_fingerprint(collected_intended):
     collect.collect_demos(out, TASKS, 2, progress=False, **KWARGS)
   with pytest.raises(ValueError, match=r"labels: expected one of"):
     collect.collect_demos(out, TASKS, 2, progress=False, labels="clean", **KWARGS)
+
+
+def _written_keys(dataset_dir):
+  from robotics_transformer.data import rlds_writer
+  with open(os.path.join(dataset_dir, rlds_writer.STATE_FILENAME)) as f:
+    return [k for shard in json.load(f)["shards"] for k in shard["keys"]]
+
+
+def test_batches_written_in_order_while_the_next_one_simulates(tmp_path):
+  # The module docstring's rule: episode e runs from key fold_in(key(seed), e) and the first
+  # successful episodes in index order are kept, also with the next batch dispatched before
+  # the current one is written; no batch past the one that completes the set is recorded.
+  kwargs = dict(KWARGS, episodes_per_shard=2)
+  first = collect.collect_demos(tmp_path, TASKS, 3, progress=False, **kwargs)
+  state = json.loads((tmp_path / collect.STATE_FILE).read_text())
+  attempted = state["attempted_batches"]
+  successes = [f"e{i:07d}" for i in range(2 * (max(attempted) + 1))
+               if f"e{i:07d}" not in state["failed"]]
+  assert _written_keys(first.dataset_dir) == successes[:3]
+  assert attempted == list(range(len(attempted)))
+  # The last recorded batch is the first one that reached 3 episodes.
+  assert len([k for k in successes if int(k[1:]) < 2 * (max(attempted))]) < 3
+  # Resuming to 5 keeps the first 3 and appends the next successes in order.
+  more = collect.collect_demos(tmp_path, TASKS, 5, progress=False, **kwargs)
+  state = json.loads((tmp_path / collect.STATE_FILE).read_text())
+  successes = [f"e{i:07d}" for i in range(2 * (max(state["attempted_batches"]) + 1))
+               if f"e{i:07d}" not in state["failed"]]
+  assert _written_keys(more.dataset_dir) == successes[:5]
+  assert more.episodes_written == 5

@@ -222,41 +222,64 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
   done_batches = set(state["attempted_batches"])
   bar = tqdm.tqdm(total=episodes, initial=min(writer.num_episodes, episodes),
                   desc="demo episodes", disable=not progress)
-  batch = 0
-  with writer:
-    while writer.num_episodes < episodes:
-      indices = [batch * num_worlds + w for w in range(num_worlds)]
-      keys_needed = [f"e{e:07d}" for e in indices]
-      if batch in done_batches and all(k in writer.completed_keys or k in state["failed"]
-                                       for k in keys_needed):
-        batch += 1
-        continue
-      task_ids = np.asarray([task_of_episode(e) for e in indices], np.int32)
-      keys = jnp.stack([jax.random.fold_in(jax.random.key(seed), e) for e in indices])
-      success, terminated, trajectory = run_batch(keys, jnp.asarray(task_ids))
-      success, terminated = np.asarray(success), np.asarray(terminated)
-      trajectory = jax.tree.map(np.asarray, trajectory)
-      lengths = trajectory["active"].sum(axis=0)
-      for w, key in enumerate(keys_needed):
-        if writer.num_episodes >= episodes:
-          break
-        task = tasks[task_ids[w]]
-        if key in writer.completed_keys:
-          continue
-        if not success[w]:
-          state["failed"][key] = task.skill.label
-          if not keep_failures:
-            continue
-        writer.add_episode(
-            _episode_steps(trajectory, w, int(lengths[w]), task.instruction, bool(success[w]),
-                           bool(terminated[w]), ACTION_CONVENTIONS[action_convention],
-                           labels),
-            episode_metadata=_metadata(task, bool(success[w])), key=key)
-        bar.update(1)
-      state["attempted_batches"] = sorted(done_batches | {batch})
-      done_batches.add(batch)
-      _save_json(state_path, state)
+
+  def batches_to_run():
+    """Batch indices in order, less those a resumed run has finished (every key written or
+    failed)."""
+    batch = 0
+    while True:
+      keys_needed = [f"e{batch * num_worlds + w:07d}" for w in range(num_worlds)]
+      completed = writer.completed_keys
+      if not (batch in done_batches and all(k in completed or k in state["failed"]
+                                            for k in keys_needed)):
+        yield batch
       batch += 1
+
+  def launch(batch):
+    """Dispatches ``batch``'s rollouts (asynchronously: JAX returns before they finish)."""
+    indices = [batch * num_worlds + w for w in range(num_worlds)]
+    task_ids = np.asarray([task_of_episode(e) for e in indices], np.int32)
+    keys = jnp.stack([jax.random.fold_in(jax.random.key(seed), e) for e in indices])
+    return batch, task_ids, run_batch(keys, jnp.asarray(task_ids))
+
+  def write(batch, task_ids, outputs):
+    """Writes ``batch``'s successful episodes (up to ``episodes``) and records the batch."""
+    success, terminated, trajectory = jax.tree.map(np.asarray, outputs)
+    lengths = trajectory["active"].sum(axis=0)
+    completed = writer.completed_keys
+    for w in range(num_worlds):
+      key = f"e{batch * num_worlds + w:07d}"
+      if writer.num_episodes >= episodes:
+        break
+      task = tasks[task_ids[w]]
+      if key in completed:
+        continue
+      if not success[w]:
+        state["failed"][key] = task.skill.label
+        if not keep_failures:
+          continue
+      writer.add_episode(
+          _episode_steps(trajectory, w, int(lengths[w]), task.instruction, bool(success[w]),
+                         bool(terminated[w]), ACTION_CONVENTIONS[action_convention], labels),
+          episode_metadata=_metadata(task, bool(success[w])), key=key)
+      bar.update(1)
+    state["attempted_batches"] = sorted(done_batches | {batch})
+    done_batches.add(batch)
+    _save_json(state_path, state)
+
+  with writer:
+    order = batches_to_run()
+    current = launch(next(order)) if writer.num_episodes < episodes else None
+    while current is not None:
+      # The next batch simulates on the device while this one is encoded and written on the
+      # host (the writer's JPEG encoding and serialisation: ~15 ms an episode of 35 steps at
+      # 128 x 160 on one core), when this one cannot finish the collection: no batch is
+      # dispatched that is not needed (one left running would outlive the simulator).
+      ahead = (launch(next(order)) if writer.num_episodes + num_worlds < episodes else None)
+      write(*current)
+      if ahead is None and writer.num_episodes < episodes:
+        ahead = launch(next(order))
+      current = ahead
   bar.close()
   failures: dict[str, int] = {}
   for skill in state["failed"].values():
