@@ -154,3 +154,27 @@ def test_row_configs_are_checked_with_the_row_named():
                      match=r"row bcz: 1 invalid (?s:.)*num_train_steps: expected an integer >= 1, "
                            r"got -5"):
     row_runner.check_row_configs([good, bad])
+
+
+def test_training_time_over_resumed_calls_is_summed_from_the_log(tmp_path):
+  # Call 1 logs steps 100-300 (checkpoint at 200) and is killed while writing a line; call 2
+  # resumes from step 200 and logs 300 again (its first interval includes its compile) and 400.
+  logs = tmp_path / "logs"
+  logs.mkdir()
+  records = [(100, 2.0), (200, 4.0), (300, 1.0), (400, 5.0)]
+  with open(logs / "metrics.jsonl", "w") as f:
+    for step, rate in [(100, 2.0), (200, 4.0), (300, 9.0)]:   # call 1 (its 300 is replaced)
+      f.write(json.dumps({"step": step, "train/steps_per_second": rate}) + "\n")
+    f.write('{"step": 30')                                    # the line the kill cut
+    f.write("\n")
+    for step, rate in records[2:]:                            # call 2
+      f.write(json.dumps({"step": step, "train/steps_per_second": rate}) + "\n")
+  expected = 100 / 2.0 + 100 / 4.0 + 100 / 1.0 + 100 / 5.0
+  trained = row_training.TrainedModel(policy=None, train_s=7.0, steps=400, final_loss=None,
+                                      config=None)
+  assert row_runner.training_wall_s(str(tmp_path), trained) == pytest.approx(expected)
+  # A log that does not reach the trained step falls back to the call's own time.
+  short = row_training.TrainedModel(policy=None, train_s=7.0, steps=500, final_loss=None,
+                                    config=None)
+  assert row_runner.logged_training_s(str(tmp_path), 500) is None
+  assert row_runner.training_wall_s(str(tmp_path), short) == 7.0

@@ -23,12 +23,13 @@ from typing import Any
 
 import jax
 import ml_collections
+import numpy as np
 
 from robotics_transformer.evaluation import comparison
 from robotics_transformer.evaluation import core as evaluation_core
 from robotics_transformer.experiments import results_cache, row_training, tables
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, load_policy
-from robotics_transformer.train_lib import config_checks
+from robotics_transformer.train_lib import config_checks, curves, metric_writers
 
 # (policy, its training config) -> JSON-able held-out metrics (e.g. token accuracy).
 HeldOutFn = Callable[[SequencePolicy, ml_collections.ConfigDict], dict]
@@ -107,10 +108,29 @@ def trainable_parameters(variables: Mapping[str, Any]) -> int:
   return sum(int(leaf.size) for leaf in jax.tree_util.tree_leaves(variables["params"]))
 
 
+def logged_training_s(workdir: str, steps: int) -> float | None:
+  """Seconds the training took to reach ``steps``, summed from its log
+  (``<workdir>/logs/metrics.jsonl``: each interval's steps / ``train/steps_per_second``, the
+  last record of a step repeated after a resume), so a run trained over several calls (some
+  killed at a time limit) counts each of its steps once; None without a log reaching
+  ``steps``."""
+  path = os.path.join(workdir, "logs", metric_writers.JSONL_FILE)
+  if not os.path.exists(path):
+    return None
+  logged, rates = curves.series(curves.read_metrics(path), "train/steps_per_second")
+  if not len(logged) or logged[-1] != steps:
+    return None
+  return float(np.sum(np.diff(logged, prepend=0) / rates))
+
+
 def training_wall_s(workdir: str, trained: row_training.TrainedModel) -> float:
-  """The wall time of the call that trained the run to ``trained.steps``, kept in
-  ``<workdir>/train_wall.json``: a later call that only loaded the finished run reports it,
-  not its own seconds."""
+  """The run's training time: :func:`logged_training_s` where the training log has it, else
+  the wall time of the call that trained the run to ``trained.steps``, kept in
+  ``<workdir>/train_wall.json`` (a later call that only loaded the finished run reports it,
+  not its own seconds)."""
+  logged = logged_training_s(workdir, trained.steps)
+  if logged is not None:
+    return logged
   path = os.path.join(workdir, TRAIN_WALL_FILE)
   if os.path.exists(path):
     with open(path) as f:
