@@ -1,4 +1,5 @@
-"""EpisodeStream: every window once per epoch, determinism, resume, hold-out, bad episodes."""
+"""EpisodeStream: every window once per epoch, determinism, resume, hold-out, bad episodes, its
+files closed by close()."""
 
 import concurrent.futures
 import dataclasses
@@ -6,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from open_files import open_files_under, requires_proc_fd
 from robotics_transformer.data import adapters, synthetic
 from robotics_transformer.data.episode_stream import EpisodeStream, StreamState
 from robotics_transformer.data.holdout import InstructionHoldOut
@@ -58,6 +60,16 @@ def test_one_epoch_yields_every_window_once(folder, pool, lengths):
   assert _ids(stream, next_epoch) != _ids(stream, refs)  # reshuffled each epoch
   assert refs[0].episode.frames.shape[1:] == (4, 5, 3)  # resized once, before windowing
   stream.close()
+
+
+@requires_proc_fd
+def test_close_closes_the_source_files(tmp_path, pool, lengths):
+  folder = synthetic.write_synthetic_dataset(tmp_path, "toy", episodes_per_shard=4, **KWARGS)
+  stream = _stream(folder, pool)
+  stream.take(sum(lengths))  # one epoch: every episode read, the next segment loading
+  assert len(open_files_under(folder)) == 3  # 9 episodes, 4 per shard
+  stream.close()
+  assert open_files_under(folder) == []
 
 
 def test_unshuffled_order_is_the_split_order(folder, pool, lengths):

@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 
+from open_files import open_files_under, requires_proc_fd
 from robotics_transformer import specs
 from robotics_transformer.data import config as config_lib
 from robotics_transformer.data import pipeline, sources, synthetic
@@ -135,6 +136,19 @@ def test_resume_from_state_gives_identical_batches(folder):
   _assert_same(resumed, uninterrupted[3:])
   with pytest.raises(ValueError, match="different data config"):
     pipeline.make_train_iterator(_config(folder, seed=5), state=state)
+
+
+@requires_proc_fd
+def test_closed_iterators_leave_no_shard_file_open(tmp_path):
+  # A folder of its own: the other tests' sources may still hold the shared one's files.
+  folder = synthetic.write_synthetic_dataset(tmp_path, "toy", episodes_per_shard=3, **KWARGS)
+  with pipeline.make_train_iterator(_config(folder)) as it:
+    for _ in range(6):  # 4 windows per batch: every episode's segment read at least once
+      next(it)
+    assert open_files_under(folder)  # 3 shard files, opened by the reads
+  with pipeline.make_eval_iterator(_config(folder)) as it:
+    list(it)
+  assert open_files_under(folder) == []
 
 
 def test_eval_iterator_is_one_pass_without_augmentation(folder, episodes):

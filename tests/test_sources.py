@@ -1,10 +1,12 @@
-"""EpisodeSource: local resolution (no network), episode splits, host shards, parsing."""
+"""EpisodeSource: local resolution (no network), episode splits, host shards, parsing, closing
+its shard files."""
 
 import os
 
 import numpy as np
 import pytest
 
+from open_files import open_files_under, requires_proc_fd
 from robotics_transformer.data import sources, synthetic
 
 SHAPE = (8, 10, 3)
@@ -70,6 +72,29 @@ def test_array_record_reads_the_same(data_dir):
         i, ["steps/action/world_vector"])
     np.testing.assert_array_equal(a["steps/action/world_vector"],
                                   b["steps/action/world_vector"])
+
+
+@requires_proc_fd
+@pytest.mark.parametrize("file_format", ["tfrecord", "array_record"])
+def test_close_releases_every_shard_file_and_reads_reopen(tmp_path, file_format):
+  # A set of its own: sources of the other tests may still hold the shared sets' files.
+  folder = synthetic.write_synthetic_dataset(tmp_path, "toy", episodes_per_shard=3,
+                                             file_format=file_format, **KWARGS)
+  shard_files = sorted(os.path.join(os.path.realpath(folder), f) for f in os.listdir(folder)
+                       if "-train." in f)
+  assert len(shard_files) == 3  # 7 episodes, 3 per shard
+  with sources.EpisodeSource(folder) as source:
+    first = source.read(0)
+    assert open_files_under(folder) == shard_files[:1]  # opened on first read, kept open
+    for i in range(len(source)):
+      source.read(i)
+    assert open_files_under(folder) == shard_files
+    source.close()
+    assert open_files_under(folder) == []
+    again = source.read(0)  # a read after close opens the shard again
+    assert open_files_under(folder) == shard_files[:1]
+    assert again["steps/observation/image"] == first["steps/observation/image"]
+  assert open_files_under(folder) == []  # the context manager closes
 
 
 def test_split_slices_are_disjoint_episodes(data_dir, episodes):

@@ -1,6 +1,7 @@
 """The validation pass before training: every episode read once, each kind of bad episode
 (a NaN action, an action beyond the spec's bounds, a flipped byte inside a record) reported
-with its episode, the others counted; the pipeline's raise / skip policies."""
+with its episode, the others counted; the pipeline's raise / skip policies; no shard file left
+open after the pass."""
 
 import concurrent.futures
 import logging
@@ -9,6 +10,7 @@ import os
 import numpy as np
 import pytest
 
+from open_files import open_files_under, requires_proc_fd
 from robotics_transformer.data import adapters, config as config_lib, pipeline, synthetic
 from robotics_transformer.data import tfrecord, validation
 from robotics_transformer.data.sources import EpisodeSource
@@ -103,3 +105,14 @@ def test_clipped_bounds_leave_only_the_nan_and_the_crc(bad_folder):
   cfg.action_bounds = "clip"
   reports = pipeline.validate_data(cfg)
   assert sum(len(r.invalid) for r in reports) == 2
+
+
+@requires_proc_fd
+def test_the_pass_leaves_no_shard_file_open(tmp_path):
+  # Every source of the pass opened each shard it read; training opens its own afterwards.
+  folder = synthetic.write_synthetic_dataset(tmp_path, "toy", num_episodes=7,
+                                             episodes_per_shard=3, steps_per_episode=(2, 4),
+                                             image_shape=SHAPE, seed=1)
+  reports = pipeline.validate_data(_config(folder))  # train and eval splits: 7 episodes
+  assert sum(r.episodes for r in reports) == 7 and not any(r.invalid for r in reports)
+  assert open_files_under(folder) == []

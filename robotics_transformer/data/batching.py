@@ -110,7 +110,8 @@ class WindowBatcher:
     return self
 
   def close(self) -> None:
-    """Stops the streams' background segment loading."""
+    """Stops the streams' background segment loading and closes their files (call it when
+    ``pool`` runs none of their reads, e.g. after its shutdown)."""
     for stream in self._streams:
       stream.close()
 

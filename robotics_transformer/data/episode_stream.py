@@ -143,9 +143,12 @@ class EpisodeStream:
     self._epoch_has_windows = state.segment > 0 or state.offset > 0
 
   def close(self) -> None:
+    """Stops the background segment loading and closes the source's files; call it when
+    ``pool`` runs none of this stream's reads (e.g. after the pool's shutdown)."""
     for future in self._pending.values():
       future.cancel()
     self._loader.shutdown(wait=True, cancel_futures=True)
+    self.source.close()
 
   # --- loading -----------------------------------------------------------------------------
 

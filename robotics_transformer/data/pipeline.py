@@ -132,20 +132,25 @@ def validate_data(config: ml_collections.ConfigDict, modes: tuple[str, ...] = MO
   # i % process_count == process_index, whenever data.num_shards is not the process count.
   num_shards = config.get("num_shards", 0) or process_count
   shards = process_shards(num_shards, process_index, process_count)
-  reports, seen = [], set()
-  with concurrent.futures.ThreadPoolExecutor(config.num_workers,
-                                             thread_name_prefix="rt1-validate") as pool:
-    for mode in modes:
-      for _, dataset_cfg in sorted(config.datasets.items()):
-        adapter = _dataset_adapter(dataset_cfg, config.get("action_bounds", "raise"))
-        for shard in shards:
-          source = _source(config, dataset_cfg, mode == "train", shard, num_shards)
-          key = (source.dataset_dir, source.split, dataset_cfg.adapter, shard)
-          if key in seen:
-            continue
-          seen.add(key)
-          reports.append(validation.validate_source(source, adapter, pool))
-          logging.info("validated %s", reports[-1].summary())
+  reports, seen, sources = [], set(), []
+  try:
+    with concurrent.futures.ThreadPoolExecutor(config.num_workers,
+                                               thread_name_prefix="rt1-validate") as pool:
+      for mode in modes:
+        for _, dataset_cfg in sorted(config.datasets.items()):
+          adapter = _dataset_adapter(dataset_cfg, config.get("action_bounds", "raise"))
+          for shard in shards:
+            source = _source(config, dataset_cfg, mode == "train", shard, num_shards)
+            sources.append(source)
+            key = (source.dataset_dir, source.split, dataset_cfg.adapter, shard)
+            if key in seen:
+              continue
+            seen.add(key)
+            reports.append(validation.validate_source(source, adapter, pool))
+            logging.info("validated %s", reports[-1].summary())
+  finally:  # after the pool's shutdown: no read is running
+    for source in sources:
+      source.close()
   error = validation.invalid_error(reports)
   if error is not None:
     if config.invalid_episodes == "raise":
@@ -347,9 +352,10 @@ class DeviceIterator:
       return
     self._stop.set()
     self._thread.join()
+    # The pool first: the streams close their files, which no read may be using then.
+    self._pool.shutdown(wait=True, cancel_futures=True)
     for batcher in self._batchers.values():
       batcher.close()
-    self._pool.shutdown(wait=True, cancel_futures=True)
 
   def __enter__(self) -> "DeviceIterator":
     return self

@@ -13,7 +13,8 @@ TFDS's own split slicing, so train/validation splits are by episode.
 
 Episodes are read by index (random access): TFRecord shards are indexed once by scanning the
 record headers (:mod:`robotics_transformer.data.tfrecord`; header CRCs checked then, a record's
-data CRC when it is read), ArrayRecord shards through ``ArrayRecordReader``. A record is parsed
+data CRC when it is read), ArrayRecord shards through ``ArrayRecordReader``. A shard's file is
+opened on its first read and stays open until :meth:`EpisodeSource.close`. A record is parsed
 with TFDS's copy of the ``tf.train.Example`` protobuf (``tensorflow_datasets.proto``; no
 TensorFlow needed) straight into numpy: one flat dict per episode, keyed by the
 feature path (``"steps/observation/image"``, ``"steps/action/world_vector"``,
@@ -192,7 +193,7 @@ def leaf_features(features: tfds.features.FeaturesDict) -> dict[str, LeafFeature
 
 
 class _TFRecordShard:
-  """Random access to the records of one TFRecord file (offsets indexed on first use).
+  """Random access to the records of one TFRecord file (opened and indexed on first use).
 
   Header CRCs are checked when the file is indexed, a record's data CRC when it is read.
   """
@@ -204,25 +205,38 @@ class _TFRecordShard:
     self._lock = threading.Lock()
     self._file: storage.RandomAccessFile | None = None
 
-  def _index(self) -> list[tuple[int, int]]:
+  def _opened(self) -> tuple[list[tuple[int, int]], storage.RandomAccessFile]:
+    """(record offsets, open file), opening and indexing the file on first use."""
     with self._lock:
-      if self._offsets is None:
-        self._file = storage.RandomAccessFile(self.path)
-        offsets = tfrecord.index_records(self._file.pread, self._file.size, self.path)
-        if len(offsets) != self._num_records:
-          raise IOError(f"{self.path}: expected {self._num_records} TFRecord records "
-                        f"(dataset_info.json), found {len(offsets)}")
-        self._offsets = offsets
-    return self._offsets
+      if self._file is None:
+        file = storage.RandomAccessFile(self.path)
+        try:
+          offsets = tfrecord.index_records(file.pread, file.size, self.path)
+          if len(offsets) != self._num_records:
+            raise IOError(f"{self.path}: expected {self._num_records} TFRecord records "
+                          f"(dataset_info.json), found {len(offsets)}")
+        except BaseException:
+          file.close()
+          raise
+        self._offsets, self._file = offsets, file
+      return self._offsets, self._file
 
   def read(self, index: int) -> bytes:
-    offset, length = self._index()[index]
-    return tfrecord.check_data(self._file.pread(length + tfrecord.FOOTER_BYTES, offset),
+    offsets, file = self._opened()
+    offset, length = offsets[index]
+    return tfrecord.check_data(file.pread(length + tfrecord.FOOTER_BYTES, offset),
                                length, self.path, index, offset - tfrecord.HEADER_BYTES)
+
+  def close(self) -> None:
+    """Closes the file (a later read opens and indexes it again)."""
+    with self._lock:
+      if self._file is not None:
+        self._file.close()
+      self._offsets, self._file = None, None
 
 
 class _ArrayRecordShard:
-  """Random access to the records of one ArrayRecord file."""
+  """Random access to the records of one ArrayRecord file (opened on first use)."""
 
   def __init__(self, path: str, num_records: int):
     self.path = path
@@ -233,12 +247,20 @@ class _ArrayRecordShard:
   def read(self, index: int) -> bytes:
     with self._lock:
       if self._reader is None:
-        self._reader = array_record_module.ArrayRecordReader(
-            self.path, "readahead_buffer_size:0")
-        if self._reader.num_records() != self._num_records:
-          raise IOError(f"{self.path}: expected {self._num_records} records, found "
-                        f"{self._reader.num_records()}")
+        reader = array_record_module.ArrayRecordReader(self.path, "readahead_buffer_size:0")
+        found = reader.num_records()
+        if found != self._num_records:
+          reader.close()
+          raise IOError(f"{self.path}: expected {self._num_records} records, found {found}")
+        self._reader = reader
       return self._reader.read([index])[0]
+
+  def close(self) -> None:
+    """Closes the reader (a later read opens it again)."""
+    with self._lock:
+      if self._reader is not None:
+        self._reader.close()
+      self._reader = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -327,6 +349,19 @@ class EpisodeSource:
     ref = self.episodes[i]
     record = self._shards[ref.shard].read(ref.index_in_shard)
     return parse_episode(record, self.leaves, keys, where=self.describe(i))
+
+  def close(self) -> None:
+    """Closes the shard files opened so far (one per shard read: without it a process that
+    opens many sources, e.g. the validation pass and then training, keeps every one's files
+    open). Call it when no read is running; a later read opens its shard again."""
+    for shard in self._shards:
+      shard.close()
+
+  def __enter__(self) -> "EpisodeSource":
+    return self
+
+  def __exit__(self, *exc_info) -> None:
+    self.close()
 
 
 def _feature_values(feature: tf_example_pb2.Feature) -> Any:

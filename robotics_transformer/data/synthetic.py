@@ -104,13 +104,19 @@ def write_synthetic_dataset(data_dir: str | os.PathLike, name: str, *, version: 
                             **episode_kwargs: Any) -> str:
   """Writes :func:`synthetic_episodes` (``episode_kwargs``) with keys ``str(i)``.
 
-  Returns the dataset folder (``<data_dir>/<name>/<version>``). Resumes an interrupted write.
+  Returns the dataset folder (``<data_dir>/<name>/<version>``). Resumes an interrupted write;
+  a finished one is returned without generating its episodes again.
   """
   image_shape = episode_kwargs.get("image_shape", fractal_schema.FRACTAL_IMAGE_SHAPE)
   with rlds_writer.FractalRLDSWriter(data_dir, name, version=version, image_shape=image_shape,
                                      episodes_per_shard=episodes_per_shard,
                                      file_format=file_format,
                                      image_encoding=image_encoding) as writer:
+    count = episode_kwargs.get("num_episodes")  # synthetic_episodes refuses a missing one
+    if count is not None and {str(i) for i in range(count)} <= writer.completed_keys:
+      return writer.dataset_dir
+    # An interrupted write regenerates every episode (one random stream) and skips the
+    # written ones.
     episodes = synthetic_episodes(**episode_kwargs)
     for i, steps in enumerate(tqdm(episodes, total=episode_kwargs.get("num_episodes"),
                                    desc=f"writing {name}", disable=not progress)):
