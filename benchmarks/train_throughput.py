@@ -34,9 +34,10 @@ alternating dtypes, until ``--budget_s`` is spent; the rest are reported as skip
 With ``--data=DIR`` (a TFDS/RLDS dataset folder, e.g. ``<demos>/classroom_demos/1.0.0`` or
 ``fractal20220817_data/0.1.0``) every configuration is also timed with the real input pipeline
 (``data.pipeline.make_train_iterator``: decode, windows, augmentation, prefetch to the device)
-feeding the same jitted step; that row's step time includes waiting for the next batch, so
-its windows/s is the end-to-end training rate and the gap to the synthetic row is the input
-pipeline's cost.
+with the data settings of the ``--config`` training run (``configs/training.py``: its worker
+threads, segments, shuffle; ``small``: 8 workers, segments of 64 episodes) feeding the same
+jitted step; that row's step time includes waiting for the next batch, so its windows/s is
+the end-to-end training rate and the gap to the synthetic row is the input pipeline's cost.
 
 Synthetic rows need jax, flax, optax, numpy and ml_collections only (no TensorFlow,
 tensorboardX, tqdm); ``--data`` also needs tensorflow-datasets (the real pipeline reads its
@@ -172,21 +173,31 @@ def build_setup(config_name: str, image: tuple[int, int], dtype: str, row: str =
   return TrainSetup(m, network, agent, state)
 
 
-def pipeline_row(setup: TrainSetup, compiled_step: Any, batch: int, steps: int, warmup: int,
-                 data_dir: str) -> Row:
-  """The synthetic row's compiled train step fed by the real input pipeline reading
-  ``data_dir``, placing batches on the same single device (no second compilation)."""
-  # TensorFlow is imported only here: synthetic rows run on hosts without it.
+def pipeline_data_config(config_name: str, data_dir: str, model: Any, batch: int) -> Any:
+  """The ``data`` ConfigDict the training run of ``config_name`` reads with (its workers,
+  segments, shuffle, prefetch: ``configs/training.py``), reading ``data_dir`` in batches of
+  ``batch`` windows of ``model``'s frames."""
   from robotics_transformer.configs import training  # pylint: disable=g-import-not-at-top
   from robotics_transformer.data import config as data_config  # pylint: disable=g-import-not-at-top
+  data = training.get_config(config_name).data
+  data.datasets = {"data": data_config.dataset_config(data_dir)}
+  data.batch_size = batch
+  data.image_height, data.image_width = model.image_height, model.image_width
+  data.time_sequence_length = model.time_sequence_length
+  return data
+
+
+def pipeline_row(setup: TrainSetup, compiled_step: Any, batch: int, steps: int, warmup: int,
+                 data_dir: str, config_name: str) -> Row:
+  """The synthetic row's compiled train step fed by the real input pipeline reading
+  ``data_dir`` with the ``config_name`` training run's data settings
+  (:func:`pipeline_data_config`), placing batches on the same single device (no second
+  compilation)."""
+  # The pipeline (tensorflow-datasets) is imported only here: synthetic rows run without it.
   from robotics_transformer.data import pipeline  # pylint: disable=g-import-not-at-top
   from robotics_transformer.train_lib import sharding  # pylint: disable=g-import-not-at-top
   m = setup.model
-  data = training.get_config("tiny").data  # the training default's pipeline settings
-  data.datasets = {"data": data_config.dataset_config(data_dir)}
-  data.batch_size = batch
-  data.image_height, data.image_width = m.image_height, m.image_width
-  data.time_sequence_length = m.time_sequence_length
+  data = pipeline_data_config(config_name, data_dir, m, batch)
   row = Row(m.dtype, batch, batches="pipeline", remat=remat_label(m))
   mesh = Mesh(np.asarray(jax.devices()[:1]), (sharding.BATCH_AXIS,))
   with pipeline.make_train_iterator(data, mesh=mesh,
@@ -303,11 +314,13 @@ def main(argv=None) -> None:
   remats = list(args.remat_layers)
   depthwise_values = list(args.depthwise)
   device = jax.devices()[0]
+  pipeline_note = (f" and the input pipeline reading {args.data} (the data settings of "
+                   f"training config {args.config})" if args.data else "")
   title = (f"train_throughput: {datetime.date.today()}, {device.device_kind} "
            f"({jax.device_count()} x {device.platform}), config {args.config}"
            f"{f' row {args.row}' if args.row else ''}, images "
            f"{image[0]} x {image[1]}, T=6, synthetic device-resident batches"
-           f"{f' and the input pipeline reading {args.data}' if args.data else ''}, Adam, "
+           f"{pipeline_note}, Adam, "
            f"median of {args.steps} steps after {args.warmup} warm-up, jax {jax.__version__}")
   print(title, flush=True)
   start = time.perf_counter()
@@ -332,7 +345,7 @@ def main(argv=None) -> None:
         print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
         if args.data and row.status == "ok":
           rows.append(pipeline_row(setup, compiled_step, batch, args.steps, args.warmup,
-                                   args.data))
+                                   args.data, args.config))
           print(table(rows[-1:]).splitlines()[-1], flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")

@@ -1,6 +1,8 @@
 """benchmarks/train_throughput.py: the FLOP count behind its MFU column, checked against the
-closed-form FLOPs of a matmul and of a convolution (2 per multiply-add), and the model its
---row / --remat_layers flags select."""
+closed-form FLOPs of a matmul and of a convolution (2 per multiply-add), the model its
+--row / --remat_layers flags select, and the data settings its --data row reads with."""
+
+import types
 
 import jax
 import jax.numpy as jnp
@@ -50,3 +52,16 @@ def test_depthwise_selects_the_formulation(tt):
   setup = tt.build_setup("tiny", (32, 40), "float32", depthwise="grouped")
   assert setup.network.depthwise_implementation == "grouped"
   assert tt.build_setup("tiny", (32, 40), "float32").network.depthwise_implementation == "auto"
+
+
+def test_pipeline_row_reads_with_the_training_configs_data_settings(tt):
+  model = types.SimpleNamespace(image_height=32, image_width=40, time_sequence_length=6)
+  # configs/training.py: the small recipe reads with 8 workers and segments of 64 episodes, the
+  # tiny CPU default with 2 and 16.
+  for name, workers, segment in (("small", 8, 64), ("tiny", 2, 16)):
+    data = tt.pipeline_data_config(name, "/data/demos/1.0.0", model, 16)
+    assert (data.num_workers, data.segment_episodes, data.shuffle) == (workers, segment, True)
+    assert list(data.datasets) == ["data"]
+    assert data.datasets["data"].dataset == "/data/demos/1.0.0"
+    assert (data.batch_size, data.image_height, data.image_width,
+            data.time_sequence_length) == (16, 32, 40, 6)
