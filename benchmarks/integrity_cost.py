@@ -1,7 +1,7 @@
 """Cost of the integrity checks on this machine's CPU: checkpoint checksums and the dataset
 validation pass (docs/checkpoint_design.md "Checksums", docs/data_pipeline.md "Validation pass").
 
-    python benchmarks/integrity_cost.py [--model=tiny] [--episodes=40] [--steps=43]
+    python benchmarks/integrity_cost.py [--model=tiny] [--episodes=40] [--steps=43] [--out=FILE]
 
 1. ``checkpointing.item_checksums`` (CRC-32C) and ``digest.tree_digest`` (sha256, a policy's
    record) of the train state of ``--model`` (its real parameter shapes; Adam moments filled)
@@ -14,7 +14,10 @@ validation pass (docs/checkpoint_design.md "Checksums", docs/data_pipeline.md "V
 from __future__ import annotations
 
 import concurrent.futures
+import datetime
 import os
+import platform
+import sys
 import tempfile
 import time
 
@@ -24,10 +27,13 @@ from absl import flags
 
 from robotics_transformer import cli
 
+from records import publish
+
 _MODEL = flags.DEFINE_string("model", "tiny", "Model config whose train state is checksummed.")
 _EPISODES = flags.DEFINE_integer("episodes", 40, "Episodes of the synthetic dataset.")
 _STEPS = flags.DEFINE_integer("steps", 43, "Steps per episode.")
 _WORKERS = flags.DEFINE_integer("workers", 2, "Threads of the validation pass.")
+_OUT = flags.DEFINE_string("out", None, "Write the record (markdown) to this file.")
 
 
 def _best_of(fn, repeats: int = 3) -> float:
@@ -39,7 +45,7 @@ def _best_of(fn, repeats: int = 3) -> float:
   return min(times)
 
 
-def checkpoint_cost(model: str) -> None:
+def checkpoint_cost(model: str) -> str:
   import optax  # pylint: disable=g-import-not-at-top
   from robotics_transformer import configs, models  # pylint: disable=g-import-not-at-top
   from robotics_transformer.checkpoints import digest  # pylint: disable=g-import-not-at-top
@@ -71,16 +77,16 @@ def checkpoint_cost(model: str) -> None:
       saver.wait()
     save_s = _best_of(save)
     saver.close()
-  print(f"{model}: params + batch_stats {policy_bytes / 1e6:.1f} MB, train state total "
-        f"{nbytes / 1e6:.1f} MB")
-  print(f"  checkpoint checksums (crc32c, policy + train): {crc * 1e3:.0f} ms "
-        f"({nbytes / crc / 1e6:.0f} MB/s); Orbax save (sync, incl. checksums) "
-        f"{save_s * 1e3:.0f} ms")
-  print(f"  policy sha256 (integrity.json): {sha * 1e3:.0f} ms "
-        f"({policy_bytes / sha / 1e6:.0f} MB/s)")
+  return (f"- {model}: params + batch_stats {policy_bytes / 1e6:.1f} MB, train state total "
+          f"{nbytes / 1e6:.1f} MB\n"
+          f"  - checkpoint checksums (crc32c, policy + train): {crc * 1e3:.0f} ms "
+          f"({nbytes / crc / 1e6:.0f} MB/s); Orbax save (sync, incl. checksums) "
+          f"{save_s * 1e3:.0f} ms\n"
+          f"  - policy sha256 (integrity.json): {sha * 1e3:.0f} ms "
+          f"({policy_bytes / sha / 1e6:.0f} MB/s)\n")
 
 
-def validation_cost(episodes: int, steps: int, workers: int) -> None:
+def validation_cost(episodes: int, steps: int, workers: int) -> str:
   from robotics_transformer.data import adapters, image_ops, synthetic, validation  # pylint: disable=g-import-not-at-top
   from robotics_transformer.data.sources import EpisodeSource  # pylint: disable=g-import-not-at-top
   with tempfile.TemporaryDirectory() as data_dir:
@@ -93,19 +99,24 @@ def validation_cost(episodes: int, steps: int, workers: int) -> None:
       seconds = _best_of(lambda: validation.validate_source(
           source, adapters.FRACTAL_ADAPTER, pool), 2)
     raw = source.read(0)
+    source.close()
     frames = raw["steps/observation/image"]
     decode = _best_of(lambda: [image_ops.decode_image(f) for f in frames], 2) / len(frames)
   total = episodes * steps
-  print(f"validation pass: {episodes} episodes x {steps} steps of 256x320 JPEG "
-        f"({size / 1e6:.0f} MB) with {workers} worker(s): {seconds:.2f} s = "
-        f"{seconds / total * 1e3:.3f} ms/step, {size / seconds / 1e6:.0f} MB/s; decoding a "
-        f"frame (what training does, once per epoch): {decode * 1e3:.2f} ms")
+  return (f"- validation pass: {episodes} episodes x {steps} steps of 256x320 JPEG "
+          f"({size / 1e6:.0f} MB) with {workers} worker(s): {seconds:.2f} s = "
+          f"{seconds / total * 1e3:.3f} ms/step, {size / seconds / 1e6:.0f} MB/s; decoding a "
+          f"frame (what training does, once per epoch): {decode * 1e3:.2f} ms\n")
 
 
 def main(argv: list[str]) -> None:
   del argv
-  checkpoint_cost(_MODEL.value)
-  validation_cost(_EPISODES.value, _STEPS.value, _WORKERS.value)
+  record = (f"#### integrity_cost: {datetime.date.today()}, {platform.processor() or 'cpu'} "
+            f"({os.cpu_count()} cores), {jax.devices()[0].device_kind}; "
+            f"`python {' '.join(sys.argv)}`\n\n"
+            + checkpoint_cost(_MODEL.value)
+            + validation_cost(_EPISODES.value, _STEPS.value, _WORKERS.value))
+  publish(record, out=_OUT.value)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,8 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_integer("batch_size", 8, "Windows per step (divisible by the device count).",
                        lower_bound=1, flag_values=fv)
   flags.DEFINE_integer("steps", 3, "SGD steps.", lower_bound=1, flag_values=fv)
+  flags.DEFINE_string("out", None, "Write the record (markdown) to this file.",
+                      flag_values=fv)
   flags.DEFINE_string("notes", None, "Append a dated record to this notes file.",
                       flag_values=fv)
 
@@ -84,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
       f"| {n} | {', '.join(f'{x:.9g}' for x in ln)} |\n\n"
       f"max loss difference {np.max(np.abs(l1 - ln)):.3g}; ||params_1 - params_{n}|| / "
       f"||3-step update|| = {diff / update:.3g}\n")
-  publish(record, notes=args.notes)
+  publish(record, out=args.out, notes=args.notes)
 
 
 if __name__ == "__main__":
