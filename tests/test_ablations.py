@@ -55,6 +55,16 @@ def test_parameter_counts_at_rt1_scale():
   assert 0.6 < count("small_transformer") / count("rt1") < 0.8  # paper: 35M -> 21-25M
 
 
+@pytest.mark.parametrize("base", ["tiny", "small"])
+def test_gato_matches_rt1_size_at_the_small_bases(base):
+  # The paper compares a Gato of about RT-1's size (37M vs 35M); each base keeps that ratio,
+  # and Gato sees the EfficientNet's input size in whole 16 x 16 patches.
+  rt1, gato = _built("rt1", base), _built("gato", base)
+  assert abs(gato[2] / rt1[2] - 1) < 0.1, (gato[2], rt1[2])
+  side = rt1[0].model.image_resolution // 16
+  assert gato[1].tokens_per_image == 1 + side * side
+
+
 def test_training_config_pretraining_flag_and_window():
   config = ablations.training_config("no_history", "tiny", pretrained_efficientnet="/w")
   assert config.data.time_sequence_length == config.model.time_sequence_length == 1

@@ -21,7 +21,9 @@ Rows (``ROWS``):
 Widths of BC-Z and Gato follow the base: the ``rt1``-sized base gives ResNet-18 and a
 12-layer Gato of 16 x 16 patches at 288 x 288 (324 patches per frame); the ``tiny`` base gives
 an eighth-width ResNet and a 6-layer Gato of width 128 on 16 x 16 patches at 96 x 96 (36
-patches). Parameter counts: docs/baselines.md.
+patches); the ``small`` base the same ResNet and a 5-layer Gato of width 128 (feed-forward 256)
+on 16 x 16 patches at 128 x 128 (64 patches), 2% above RT-1's parameter count. Parameter
+counts: docs/baselines.md.
 """
 
 from __future__ import annotations
@@ -48,13 +50,18 @@ def _gato(m, full):
   m.patch_size = 16
   m.patch_channels = 32 if full else 8
   m.num_instruction_tokens = 1
-  m.image_resolution = 288 if full else 96
+  # The EfficientNet's input size, rounded down to whole patches (300 -> 288; tiny 96, small 128).
+  m.image_resolution = m.image_resolution // m.patch_size * m.patch_size
   if full:
     m.num_layers = 12
     # 12 x [32, 8, 2016, 2016] float32 attention tensors: ~134 GiB at batch 32 without
     # recomputation (OOM on an H200); with it one block's are live at a time (58.4 GiB peak,
     # 691 ms per step on an H100: docs/baselines.md).
     m.remat_layers = True
+  elif m.feed_forward_size >= 256:
+    # The small base: its RT-1's transformer one layer deeper, about RT-1's parameter count
+    # (5 layers of width 128, feed-forward 256; 2,236,176 vs 2,189,550: docs/baselines.md).
+    m.num_layers += 1
   else:
     m.num_layers, m.num_heads, m.feed_forward_size = 6, 4, 128
   for key in ("use_token_learner", "num_image_tokens", "image_model_variant",
