@@ -59,8 +59,9 @@ def _gato(m, full):
     # 691 ms per step on an H100: docs/baselines.md).
     m.remat_layers = True
   elif m.feed_forward_size >= 256:
-    # The small base: its RT-1's transformer one layer deeper, about RT-1's parameter count
-    # (5 layers of width 128, feed-forward 256; 2,236,176 vs 2,189,550: docs/baselines.md).
+    # A base whose feed-forward is wider than the tiny Gato's 128 (the small base) keeps its
+    # widths, one layer deeper: about RT-1's parameter count (small: 5 layers of width 128,
+    # feed-forward 256; 2,236,176 vs 2,189,550, docs/baselines.md).
     m.num_layers += 1
   else:
     m.num_layers, m.num_heads, m.feed_forward_size = 6, 4, 128

@@ -223,21 +223,25 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
   bar = tqdm.tqdm(total=episodes, initial=min(writer.num_episodes, episodes),
                   desc="demo episodes", disable=not progress)
 
+  def episodes_of(batch):
+    """The episode indices run by ``batch``'s worlds and their RLDS keys."""
+    indices = [batch * num_worlds + w for w in range(num_worlds)]
+    return indices, [f"e{e:07d}" for e in indices]
+
   def batches_to_run():
     """Batch indices in order, less those a resumed run has finished (every key written or
     failed)."""
     batch = 0
     while True:
-      keys_needed = [f"e{batch * num_worlds + w:07d}" for w in range(num_worlds)]
       completed = writer.completed_keys
       if not (batch in done_batches and all(k in completed or k in state["failed"]
-                                            for k in keys_needed)):
+                                            for k in episodes_of(batch)[1])):
         yield batch
       batch += 1
 
   def launch(batch):
     """Dispatches ``batch``'s rollouts (asynchronously: JAX returns before they finish)."""
-    indices = [batch * num_worlds + w for w in range(num_worlds)]
+    indices, _ = episodes_of(batch)
     task_ids = np.asarray([task_of_episode(e) for e in indices], np.int32)
     keys = jnp.stack([jax.random.fold_in(jax.random.key(seed), e) for e in indices])
     return batch, task_ids, run_batch(keys, jnp.asarray(task_ids))
@@ -247,8 +251,7 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
     success, terminated, trajectory = jax.tree.map(np.asarray, outputs)
     lengths = trajectory["active"].sum(axis=0)
     completed = writer.completed_keys
-    for w in range(num_worlds):
-      key = f"e{batch * num_worlds + w:07d}"
+    for w, key in enumerate(episodes_of(batch)[1]):
       if writer.num_episodes >= episodes:
         break
       task = tasks[task_ids[w]]
