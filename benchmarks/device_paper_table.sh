@@ -7,7 +7,7 @@
 # /tmp/ptg (its rows are not evaluated again) and unpack an earlier $OUT/warpcache.tgz into
 # /tmp/warpcache (Warp's CUDA kernels, built in ~2 min on first use otherwise) in a call before
 # this one. Every 15 s it copies the table, each row's metrics.jsonl and
-# the log's tail to $OUT, so a call cut at its limit still brings back what was measured; at the
+# the log's tail (and the collection's last progress lines) to $OUT, so a call cut at its limit still brings back what was measured; at the
 # end it also returns the Warp kernel cache as $OUT/warpcache.tgz. Usage:
 #   bash benchmarks/device_paper_table.sh LIMIT_S --scale=small --rows=rt1,bcz,gato \
 #       --checkpoint_every=500
@@ -24,6 +24,8 @@ copy_out() {
   done
   grep -v -E "^Module |^\s+\"|^Warp|^   |cuda_timer" "$log" | tr '\r' '\n' | grep -v "it/s]$" \
     | tail -120 > "$OUT/run_tail.log"
+  # The tail above drops progress bars; the collection's last bar lines give its rate.
+  tr '\r' '\n' < "$log" | grep -E "^demo episodes" | tail -3 > "$OUT/collect_progress.log"
 }
 (while sleep 15; do copy_out; done) &
 watcher=$!
