@@ -1,4 +1,4 @@
-"""experiments.tables: the header line, the held-out token cell, and the writer's outputs
+"""experiments.tables: the header line, the device note, the held-out token cell, and the writer's outputs
 (the table with failed rows under it, the PNG only when titled, the JSON with earlier rows)."""
 
 import json
@@ -21,6 +21,18 @@ def test_token_cell():
   assert tables.token_cell({"accuracy": 0.5, "cross_entropy": 2.0}) == "50.0% / 2.00"
   assert tables.token_cell({"accuracy": 0.375}, ", ") == "37.5%, -"
   assert tables.token_cell({}) == "-"
+
+
+def test_device_note_names_each_rows_device_only_when_they_differ():
+  here = tables.device_name()
+  assert here == f"{jax.devices()[0].device_kind} x {jax.device_count()}"
+  same = [{"row": "rt1", "device": here}, {"row": "bcz", "device": here}]
+  assert tables.device_note(same, here) == ""
+  mixed = [{"row": "rt1", "device": "NVIDIA H100 80GB HBM3 x 1"}, {"row": "bcz", "device": here},
+           {"row": "gato"}]
+  note = tables.device_note(mixed, here)
+  assert (f"rt1: NVIDIA H100 80GB HBM3 x 1; bcz: {here}; gato: not recorded" in note
+          and note.endswith("\n"))
 
 
 def _markdown(rows, header):

@@ -141,4 +141,5 @@ def markdown(rows: Sequence[Mapping[str, Any]], header: str) -> str:
                  + f" | {tables.token_cell(r.get('held_out', {}))} | {r['latency_ms']:.1f} | "
                  f"{r['params']:,} | {r['steps']} | {r['train_s']:.0f} | "
                  f"{_paper_cell(r['row'])} |")
-  return "\n".join(lines) + "\n"
+  note = tables.device_note(rows, tables.device_name())
+  return "\n".join(lines) + "\n" + ("\n" + note if note else "")

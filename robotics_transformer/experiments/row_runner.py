@@ -150,7 +150,8 @@ def run_row(spec: RowSpec, evaluation: Evaluation, *, held_out: HeldOutFn,
     The row: ``row`` (name), ``results`` (``EvaluationResults``), ``train_s``, ``eval_s``
     (simulated + held-out evaluation), ``steps``, ``final_loss``, ``params`` (trainable),
     ``held_out``, ``workdir``, ``network`` (class name), ``config`` (dict), ``evaluation``
-    (:meth:`Evaluation.settings`), ``latency_ms`` (p50 ms of a batch-1 policy step, when
+    (:meth:`Evaluation.settings`), ``device`` (``tables.device_name``: where it was trained,
+    evaluated and timed), ``latency_ms`` (p50 ms of a batch-1 policy step, when
     ``latency_iters`` > 0) and ``spec.fields``.
   """
   trained = row_training.train_model(spec.config, spec.workdir, progress=progress)
@@ -167,7 +168,8 @@ def run_row(spec: RowSpec, evaluation: Evaluation, *, held_out: HeldOutFn,
          "final_loss": None if trained.final_loss is None else float(trained.final_loss),
          "params": trainable_parameters(policy.variables), "held_out": metrics,
          "workdir": spec.workdir, "network": type(policy.network).__name__,
-         "config": spec.config.to_dict(), "evaluation": evaluation.settings(), **spec.fields}
+         "config": spec.config.to_dict(), "evaluation": evaluation.settings(),
+         "device": tables.device_name(), **spec.fields}
   if latency_iters:
     row["latency_ms"] = comparison.latency_ms(policy, latency_iters)
   return row

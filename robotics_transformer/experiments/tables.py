@@ -23,13 +23,30 @@ from robotics_transformer.experiments import results_cache
 Row = Mapping[str, Any]   # {"row": name, "results": EvaluationResults, <fields>...}
 
 
+def device_name() -> str:
+  """This process's accelerator as a row records it: ``<device kind> x <device count>``."""
+  return f"{jax.devices()[0].device_kind} x {jax.device_count()}"
+
+
 def run_header(title: str, scale: str, data: str, argv: Sequence[str] | None = None) -> str:
   """The tables' first line: ``#### <title>: <date>, scale <scale>, <device kind> x <device
   count>, <platform>; <data>; `<command line>``` (``argv``: default ``sys.argv``)."""
   command = " ".join(sys.argv if argv is None else argv)
-  return (f"#### {title}: {time.strftime('%Y-%m-%d')}, scale {scale}, "
-          f"{jax.devices()[0].device_kind} x {jax.device_count()}, {platform.platform()}; "
-          f"{data}; `{command}`")
+  return (f"#### {title}: {time.strftime('%Y-%m-%d')}, scale {scale}, {device_name()}, "
+          f"{platform.platform()}; {data}; `{command}`")
+
+
+def device_note(rows: Sequence[Row], current: str) -> str:
+  """A line naming each row's device (its ``device`` entry) when a row was measured on
+  another device than ``current`` (this run's, the header's) or did not record one; "" when
+  every row was measured on ``current``. Times (train wall, inference ms) compare only
+  between rows of one device; success rates and token metrics do not depend on it."""
+  devices = {r["row"]: r.get("device") for r in rows}
+  if all(d == current for d in devices.values()):
+    return ""
+  listed = "; ".join(f"{name}: {d or 'not recorded'}" for name, d in devices.items())
+  return (f"Rows measured on more than one device ({listed}); the header names this run's. "
+          "Times compare only between rows of one device.\n")
 
 
 def token_cell(metrics: Mapping[str, float], separator: str = " / ") -> str:
