@@ -187,3 +187,36 @@ def test_an_earlier_runs_paper_table_json_is_reused(script, tmp_path, monkeypatc
   assert saved["metadata"]["rt1"]["train_s"] == 812.0
   assert saved["metadata"]["data:100"]["same_as"] == "rt1"
   assert [r["agent"] for r in saved["results"]] == ["rt1", "data:100"]
+
+
+def _rate(successes, episodes):
+  from robotics_transformer import stats  # pylint: disable=g-import-not-at-top
+  return stats.binomial_rate(successes, episodes)
+
+
+@pytest.mark.parametrize("ours_a, ours_b, paper, want", [
+    ((40, 64), (5, 64), (97, 72), "holds"),                    # [50, 73] vs [3, 17]: disjoint
+    ((8, 64), (5, 64), (97, 72), "holds, intervals overlap"),
+    ((5, 64), (8, 64), (97, 72), "reversed, intervals overlap"),
+    ((2, 64), (40, 64), (97, 72), "reversed"),
+    ((3, 64), (3, 64), (97, 72), "tie, intervals overlap"),
+    ((40, 64), (5, 64), (59, 59), "paper ties"),
+])
+def test_ordering_verdict(ours_a, ours_b, paper, want):
+  assert pt.ordering_verdict(_rate(*ours_a), _rate(*ours_b), *paper) == want
+
+
+def test_orderings_compare_rt1_with_each_row_per_suite():
+  def row(name, seen, unseen, same_as=None):
+    suites = {"seen": {"rate": _rate(*seen)}, "unseen": {"rate": _rate(*unseen)}}
+    return {"row": name, "results": types.SimpleNamespace(suites=suites), "same_as": same_as}
+  rows = [row("rt1", (40, 64), (0, 64)), row("bcz", (5, 64), (0, 64)),
+          row("data:100", (40, 64), (0, 64), same_as="rt1"), row("gato", (45, 64), (1, 64))]
+  lines = pt.orderings_markdown(rows).splitlines()
+  assert len(lines) == 2 + 4  # header, rule, (bcz, gato) x (seen, unseen); no same_as row
+  assert lines[2] == ("| bcz | Seen Tasks | 97 vs 72 | 62 [50, 73] (n=64) vs 8 [3, 17] (n=64) "
+                      "| holds |")
+  assert lines[3].endswith("| 76 vs 19 | 0 [0, 6] (n=64) vs 0 [0, 6] (n=64) "
+                           "| tie, intervals overlap |")
+  assert lines[4].endswith("| reversed, intervals overlap |")  # gato seen 45/64 > rt1's 40/64
+  assert pt.orderings_markdown(rows[1:]) == ""  # no rt1 row: nothing to order

@@ -125,6 +125,53 @@ def _paper_cell(row: str) -> str:
   return " / ".join(f"{v:g}" for v in paper) if paper else "not in the paper"
 
 
+def ordering_verdict(ours_a, ours_b, paper_a: float, paper_b: float) -> str:
+  """Whether the paper's order of rows a and b on one suite holds here.
+
+  Args:
+    ours_a, ours_b: our ``stats.Rate`` of each row.
+    paper_a, paper_b: the paper's success % of each row.
+
+  Returns:
+    "holds" (same order, 95% intervals disjoint), "holds, intervals overlap" (same order of the
+    point estimates), "tie, intervals overlap" (equal estimates), "reversed, intervals overlap"
+    or "reversed" (disjoint); "paper ties" when the paper's numbers are equal.
+  """
+  if paper_a == paper_b:
+    return "paper ties"
+  if ours_a.rate == ours_b.rate:
+    return "tie, intervals overlap"
+  same = (ours_a.rate > ours_b.rate) == (paper_a > paper_b)
+  disjoint = ours_a.low > ours_b.high or ours_b.low > ours_a.high
+  return ("holds" if same else "reversed") + ("" if disjoint else ", intervals overlap")
+
+
+def orderings_markdown(rows: Sequence[Mapping[str, Any]], reference: str = "rt1") -> str:
+  """The paper's orderings of ``reference`` against every other row with paper numbers, per
+  suite, as a table: the paper's two numbers, ours (rate cells) and :func:`ordering_verdict`;
+  "" when ``reference`` or another comparable row is missing."""
+  by_name = {r["row"]: r for r in rows if not r.get("same_as")}
+  if reference not in by_name or reference not in PAPER:
+    return ""
+  others = [name for name in by_name if name != reference and name in PAPER]
+  if not others:
+    return ""
+  ref = by_name[reference]
+  lines = [f"| {reference} vs | suite | paper | ours | the paper's order here |",
+           "| --- | --- | --- | --- | --- |"]
+  for name in others:
+    for i, suite in enumerate(SUITES):
+      if suite not in ref["results"].suites or suite not in by_name[name]["results"].suites:
+        continue
+      mine = ref["results"].suites[suite]["rate"]
+      theirs = by_name[name]["results"].suites[suite]["rate"]
+      paper_ref, paper_other = PAPER[reference][i], PAPER[name][i]
+      lines.append(f"| {name} | {report.SUITE_TITLES[suite]} | {paper_ref:g} vs {paper_other:g} "
+                   f"| {report.rate_cell(mine)} vs {report.rate_cell(theirs)} | "
+                   f"{ordering_verdict(mine, theirs, paper_ref, paper_other)} |")
+  return "\n".join(lines) + "\n"
+
+
 def markdown(rows: Sequence[Mapping[str, Any]], header: str) -> str:
   """Table 2's layout: success % [95% CI] (episodes) per suite, held-out token accuracy /
   cross-entropy, inference ms, parameters, train steps and wall time, the paper's numbers."""
@@ -142,4 +189,7 @@ def markdown(rows: Sequence[Mapping[str, Any]], header: str) -> str:
                  f"{r['params']:,} | {r['steps']} | {r['train_s']:.0f} | "
                  f"{_paper_cell(r['row'])} |")
   note = tables.device_note(rows, tables.device_name())
-  return "\n".join(lines) + "\n" + ("\n" + note if note else "")
+  orderings = orderings_markdown(rows)
+  return ("\n".join(lines) + "\n" + ("\n" + note if note else "")
+          + ("\nThe paper's orderings (95% Wilson intervals; \"holds\" only where they are "
+             "disjoint):\n\n" + orderings if orderings else ""))
