@@ -6,17 +6,26 @@
 # --checkpoint_every). To seed a fresh machine, put an earlier run's paper_table.json in
 # /tmp/ptg (its rows are not evaluated again) and unpack an earlier $OUT/warpcache.tgz into
 # /tmp/warpcache (Warp's CUDA kernels, built in ~2 min on first use otherwise) in a call before
-# this one. Every 15 s it copies the table, each row's metrics.jsonl and
-# the log's tail (and the collection's last progress lines) to $OUT, so a call cut at its limit still brings back what was measured; at the
-# end it also returns the Warp kernel cache as $OUT/warpcache.tgz. Usage:
+# this one. Every 15 s it copies the table, each row's metrics.jsonl and the log's tail (with
+# the collection's last progress lines) to $OUT, so a call cut at its limit still brings back
+# what was measured; at the end it also returns the Warp kernel cache as $OUT/warpcache.tgz
+# unless /tmp/warpcache was seeded. Usage:
 #   bash benchmarks/device_paper_table.sh LIMIT_S --scale=small --rows=rt1,bcz,gato \
 #       --checkpoint_every=500
+# With ALSO_ROWS=<rows> a second paper_table.py runs those rows into the same table at the same
+# time, once the first has collected the demos and started its first training (a small model
+# leaves most of the GPU idle: its input pipeline is the bound). The two share the card
+# (XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 each), so their train and inference times are
+# contended, not comparable with rows run alone. Its log is /tmp/ptg_also.log ($OUT/also_tail.log).
 set -uo pipefail
 limit=$1
 shift
 root=/tmp/ptg
 log=/tmp/ptg.log
+also_log=/tmp/ptg_also.log
+also_rows=${ALSO_ROWS:-}
 mkdir -p "$root" /tmp/warpcache
+seeded=$(ls -A /tmp/warpcache)  # Warp kernels unpacked from an earlier $OUT/warpcache.tgz
 copy_out() {
   cp "$root"/paper_table.* "$OUT"/ 2>/dev/null
   for metrics in "$root"/*/logs/metrics.jsonl; do
@@ -24,20 +33,48 @@ copy_out() {
   done
   grep -v -E "^Module |^\s+\"|^Warp|^   |cuda_timer" "$log" | tr '\r' '\n' | grep -v "it/s]$" \
     | tail -120 > "$OUT/run_tail.log"
+  if [ -f "$also_log" ]; then
+    grep -v -E "^Module |^\s+\"|^Warp|^   |cuda_timer" "$also_log" | tr '\r' '\n' \
+      | grep -v "it/s]$" | tail -60 > "$OUT/also_tail.log"
+  fi
   # The tail above drops progress bars; the collection's last bar lines give its rate.
-  tr '\r' '\n' < "$log" | grep -E "^demo episodes" | tail -3 > "$OUT/collect_progress.log"
+  { echo "--- the collection's last progress lines:"
+    tr '\r' '\n' < "$log" | grep -E "^demo episodes" | tail -3; } >> "$OUT/run_tail.log"
 }
 (while sleep 15; do copy_out; done) &
 watcher=$!
 start=$(date +%s)
 echo "=== $(date -u) paper_table.py ($limit s) $*" >> "$log"
+if [ -n "$also_rows" ]; then
+  export XLA_PYTHON_CLIENT_MEM_FRACTION=0.4
+  repo=$PWD
+  (
+    # After the demos are complete and the first process trains (no two writers of the demos;
+    # device_run.sh's package layout is not redone under a running process).
+    until [ -f "$root/demos/README.md" ] && compgen -G "$root/*/logs/metrics.jsonl" > /dev/null; do
+      sleep 5
+      [ $(( $(date +%s) - start )) -ge "$limit" ] && exit 0
+    done
+    left=$(( limit - ($(date +%s) - start) ))
+    echo "=== $(date -u) paper_table.py ($left s) $* --rows=$also_rows" >> "$also_log"
+    cd /tmp/rt1pkg && PYTHONPATH="/tmp/rt1pkg:${PYTHONPATH:-}:/tmp/site" PYTHONUNBUFFERED=1 \
+      JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache WARP_CACHE_PATH=/tmp/warpcache RT1_REPO=$repo \
+      timeout --signal=INT --kill-after=20 "$left" \
+      python "$repo/benchmarks/paper_table.py" --out="$root" "$@" --rows="$also_rows" \
+      >> "$also_log" 2>&1
+    echo "=== paper_table.py (also) exit $?" >> "$also_log"
+  ) &
+  also=$!
+fi
 timeout --signal=INT --kill-after=20 "$limit" bash benchmarks/device_run.sh \
   python "$PWD/benchmarks/paper_table.py" --out="$root" "$@" >> "$log" 2>&1
 status=$?
+[ -n "$also_rows" ] && wait "$also"
 echo "=== paper_table.py exit $status after $(( $(date +%s) - start )) s" >> "$log"
 kill "$watcher" 2>/dev/null
 copy_out
-tar czf "$OUT/warpcache.tgz" -C /tmp/warpcache . 2>/dev/null
+# At most 8 files come back: the kernels only when this machine built them.
+[ -z "$seeded" ] && tar czf "$OUT/warpcache.tgz" -C /tmp/warpcache . 2>/dev/null
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>&1
 tail -5 "$log"
 exit "$status"

@@ -178,3 +178,22 @@ def test_training_time_over_resumed_calls_is_summed_from_the_log(tmp_path):
                                     config=None)
   assert row_runner.logged_training_s(str(tmp_path), 500) is None
   assert row_runner.training_wall_s(str(tmp_path), short) == 7.0
+
+
+def test_rows_another_process_finishes_meanwhile_stay_in_the_json(tmp_path, monkeypatch):
+  evaluation = row_runner.Evaluation(pt.eval_suites("pick"), 2, 0, 8, (64, 80))
+  writer = tables.TableWriter(str(tmp_path), "t", "#### t", pt.markdown)
+  other = tables.TableWriter(str(tmp_path), "t", "#### t", pt.markdown)
+  ran = []
+
+  def run_row(spec, evaluation, **kw):
+    row = _fake_row(spec, evaluation, ran, tmp_path)
+    if spec.name == "rt1":  # the other process finishes bcz while this one trains rt1
+      other.write([_fake_row(_specs(tmp_path, ["bcz"])[0], evaluation, [], tmp_path)], {})
+    return row
+
+  monkeypatch.setattr(row_runner, "run_row", run_row)
+  row_runner.run_rows(_specs(tmp_path, ["rt1", "no_history"]), evaluation, writer,
+                      held_out=_no_held_out)
+  saved = json.loads((tmp_path / "t.json").read_text())
+  assert sorted(r["agent"] for r in saved["results"]) == ["bcz", "no_history", "rt1"]

@@ -19,9 +19,11 @@ entry. Every ``paper_table.json`` written so far has this format (its rows have 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import ml_collections
@@ -58,6 +60,20 @@ def config_key(config: ml_collections.ConfigDict | Mapping[str, Any],
   if evaluation_settings is None:
     return json.dumps(as_dict, sort_keys=True)
   return json.dumps({"config": as_dict, "evaluation": evaluation_settings}, sort_keys=True)
+
+
+@contextlib.contextmanager
+def locked(path: str) -> Iterator[None]:
+  """Holds an exclusive lock on the table JSON at ``path`` (``<path>.lock``, ``flock``) so that
+  processes writing rows into one table (e.g. two row lists run side by side on one machine)
+  read and rewrite it one at a time."""
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  with open(path + ".lock", "w") as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def finished_rows(path: str, keyed_on_evaluation: bool = False) -> dict[str, dict]:

@@ -237,7 +237,9 @@ def run_rows(specs: Sequence[RowSpec], evaluation: Evaluation, writer: tables.Ta
 
   Returns:
     (the rows, row name -> error of the rows that failed). A failed row (e.g. out of device
-    memory) is reported and left out of the JSON; the rows after it still run.
+    memory) is reported and left out of the JSON; the rows after it still run. The JSON keeps
+    the rows it holds when each row is written (read under ``results_cache.locked``), so
+    processes running other rows into the same table at the same time lose none.
   """
   finished = results_cache.finished_rows(writer.json_path, keyed_on_evaluation)
   settings = evaluation.settings() if keyed_on_evaluation else None
@@ -259,6 +261,10 @@ def run_rows(specs: Sequence[RowSpec], evaluation: Evaluation, writer: tables.Ta
       print(f"row {spec.name} FAILED ({failed[spec.name]}); going on with the next row",
             file=sys.stderr, flush=True)
     names = {r["row"] for r in done}
-    earlier = [r for k, r in finished.items() if k not in by_key and r["row"] not in names]
-    print(writer.write(done, failed, earlier), flush=True)
+    # Read again, not the snapshot of the start: rows another process finished into this
+    # table meanwhile are kept, not overwritten.
+    with results_cache.locked(writer.json_path):
+      on_disk = results_cache.finished_rows(writer.json_path, keyed_on_evaluation)
+      earlier = [r for k, r in on_disk.items() if k not in by_key and r["row"] not in names]
+      print(writer.write(done, failed, earlier), flush=True)
   return done, failed
