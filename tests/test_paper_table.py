@@ -220,3 +220,32 @@ def test_orderings_compare_rt1_with_each_row_per_suite():
                            "| tie, intervals overlap |")
   assert lines[4].endswith("| reversed, intervals overlap |")  # gato seen 45/64 > rt1's 40/64
   assert pt.orderings_markdown(rows[1:]) == ""  # no rt1 row: nothing to order
+
+
+def test_table_only_rewrites_the_table_from_the_json_and_runs_nothing(script, tmp_path,
+                                                                      monkeypatch, capsys):
+  def fail(*args, **kwargs):
+    raise AssertionError("--table_only must not collect, train or evaluate")
+
+  monkeypatch.setattr(collect, "collect_demos", fail)
+  monkeypatch.setattr(row_runner, "run_row", fail)
+  # The folder sim.collect writes under <out>/demos, written out by hand.
+  demos = str(tmp_path / "demos" / "classroom_demos" / "1.0.0")
+  meta = {}
+  for row in ("rt1", "bcz"):
+    config = pt.training_config(pt.parse_run(row), row_training.SCALES["cpu"], demos)
+    meta[row] = {"row": row, "train_s": 9.0, "steps": 100, "final_loss": 0.1, "params": 7,
+                 "latency_ms": 2.0, "held_out": {"accuracy": 0.5}, "network": "N",
+                 "workdir": str(tmp_path / row), "config": config.to_dict(),
+                 "device": "NVIDIA H100 80GB HBM3 x 1" if row == "rt1" else "NVIDIA H200 x 1"}
+  report.write_json(str(tmp_path / "paper_table.json"),
+                    [summary("rt1", (True, True, False, False)),
+                     summary("bcz", (False, False, False, True))], metadata=meta)
+  assert script.main(["--scale=cpu", "--rows=rt1,bcz", "--table_only", f"--out={tmp_path}"]) == 0
+  table = (tmp_path / "paper_table.md").read_text()
+  assert "| rt1 | 50 [" in table and "| bcz | 25 [" in table
+  assert "rt1: NVIDIA H100 80GB HBM3 x 1; bcz: NVIDIA H200 x 1" in table   # two devices
+  assert "| bcz | Seen Tasks | 97 vs 72 | 50 [" in table                   # the orderings
+  with pytest.raises(SystemExit):
+    script.main(["--scale=cpu", "--rows=rt1,gato", "--table_only", f"--out={tmp_path}"])
+  assert "rows ['gato'] are not finished" in capsys.readouterr().err

@@ -276,6 +276,12 @@ def write_shard(path: str, records: Sequence[bytes], file_format: str) -> None:
   os.replace(tmp_path, path)
 
 
+def dataset_folder(data_dir: str | os.PathLike, name: str, version: str) -> str:
+  """The folder ``FractalRLDSWriter(data_dir, name, version)`` writes (and
+  ``tfds.builder_from_directory`` reads): ``<data_dir>/<name>/<version>``."""
+  return os.path.join(os.fspath(data_dir), name, str(tfds.core.Version(version)))
+
+
 def write_dataset_info(dataset_dir: str, name: str, version: str,
                        features: tfds.features.FeaturesDict, file_format: str, split: str,
                        shard_lengths: Sequence[int], num_bytes: int,
@@ -331,7 +337,7 @@ class FractalRLDSWriter:
     self._image_encoding = image_encoding
     self._description = description
     self._episodes_per_shard = int(episodes_per_shard)
-    self._dir = os.path.join(os.fspath(data_dir), name, self._version)
+    self._dir = dataset_folder(data_dir, name, self._version)
     self._features = fractal_features(self._image_shape, image_encoding)
     self._serialize = EpisodeSerializer(self._features, image_encoding)
     self._template = shard_template(self._dir, name, split, file_format)
