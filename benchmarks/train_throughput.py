@@ -27,6 +27,8 @@ recomputation of the transformer blocks in the backward pass (``Transformer.rema
 default: as the config has it). ``--depthwise=grouped,shifted`` runs each configuration with
 each formulation of the EfficientNet's depthwise convolutions
 (``film_efficientnet.depthwise_conv``; default ``auto``: shifted on CPU, grouped elsewhere).
+The step is compiled with the training loop's compiler options
+(``sequence_agent.compile_options``: on CPU, convolutions left to XLA's own emitters).
 
 Out-of-memory configurations are reported as OOM. Configurations are run small batches first,
 alternating dtypes, until ``--budget_s`` is spent; the rest are reported as skipped.
@@ -61,6 +63,7 @@ from jax.sharding import Mesh
 from robotics_transformer import cli, configs, models, specs
 from robotics_transformer.configs import ablations
 from robotics_transformer.configs.training import optimizer_config
+from robotics_transformer.sequence_agent import compile_options
 from robotics_transformer.sequence_agent import sequence_agent as agent_lib
 from robotics_transformer.sequence_agent import train_state as train_state_lib
 
@@ -234,7 +237,9 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   try:
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
     compile_start = time.perf_counter()
-    lowered = jax.jit(agent.train_step).lower(state, data)
+    lowered = jax.jit(agent.train_step,
+                      compiler_options=compile_options.train_step_compiler_options()
+                      ).lower(state, data)
     flops = step_flops(lowered)
     compiled = lowered.compile()
     row.compile_s = time.perf_counter() - compile_start

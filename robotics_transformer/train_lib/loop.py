@@ -42,6 +42,7 @@ from tqdm import tqdm
 from robotics_transformer import models
 from robotics_transformer.data import pipeline
 from robotics_transformer.sequence_agent import checkpointing
+from robotics_transformer.sequence_agent import compile_options
 from robotics_transformer.sequence_agent import sequence_agent as agent_lib
 from robotics_transformer.sequence_agent import train_state as train_state_lib
 from robotics_transformer.train_lib import config_checks
@@ -203,7 +204,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, *,
                              replicated)
 
   train_step = jax.jit(agent.train_step, in_shardings=(replicated, batch_sharded),
-                       out_shardings=(replicated, replicated))
+                       out_shardings=(replicated, replicated),
+                       compiler_options=compile_options.train_step_compiler_options())
   eval_step = jax.jit(agent.eval_step, in_shardings=(replicated, batch_sharded),
                       out_shardings=replicated)
   start = int(jax.device_get(state.step))

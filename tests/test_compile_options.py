@@ -1,0 +1,72 @@
+"""sequence_agent.compile_options: the train step's XLA options per backend."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from robotics_transformer.sequence_agent import compile_options
+
+
+def conv_step(x, kernel):
+  """A 1 x 1 convolution, NHWC, its loss and gradients (what the EfficientNet's train step has)."""
+  def loss(x, kernel):
+    y = jax.lax.conv_general_dilated(x, kernel, (1, 1), "SAME",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return jnp.sum(jnp.sin(y))
+  return jax.value_and_grad(loss, argnums=(0, 1))(x, kernel)
+
+
+def ynn_convolutions(hlo: str) -> int:
+  """Convolutions inside YNNPACK library fusions of a compiled module's text."""
+  bodies, current = {}, None
+  for line in hlo.splitlines():
+    start = re.match(r"^%?([\w.\-]+) .*\{$", line)
+    if start:
+      current = bodies.setdefault(start.group(1), [])
+    elif current is not None:
+      current.append(line)
+  called = re.findall(r"calls=%([\w.\-]+), backend_config=\{\"fusion_config\":\{\"kind\":\"__ynn",
+                      hlo)
+  return sum(" convolution(" in "\n".join(bodies.get(c, [])) for c in called)
+
+
+def test_other_backends_keep_xla_defaults():
+  assert compile_options.train_step_compiler_options("gpu") == {}
+  assert compile_options.train_step_compiler_options("tpu") == {}
+
+
+def test_cpu_options_drop_only_the_individual_convolutions():
+  names = compile_options.cpu_options()[compile_options.YNN_FUSION_OPTION].split(",")
+  assert "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION" not in names
+  assert set(names) == {"LIBRARY_FUSION_TYPE_DOT", "LIBRARY_FUSION_TYPE_REDUCE",
+                        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU options")
+def test_cpu_convolutions_leave_ynnpack_with_the_same_gradients():
+  options = compile_options.train_step_compiler_options()
+  if not options:
+    pytest.skip("this XLA does not accept the YNNPACK fusion option")
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(6, 12, 10, 8)).astype(np.float32)
+  kernel = rng.normal(size=(1, 1, 8, 24)).astype(np.float32)
+  lowered = jax.jit(conv_step).lower(x, kernel)
+  default = lowered.compile()
+  tuned = jax.jit(conv_step, compiler_options=options).lower(x, kernel).compile()
+  # The option does what it is for: XLA's default hands the convolutions to YNNPACK, the
+  # options leave them to XLA's own emitters.
+  assert ynn_convolutions(default.as_text()) > 0
+  assert ynn_convolutions(tuned.as_text()) == 0
+  # Same values: against float64 numpy (y = x . W over channels; dL/dy = cos y).
+  x64, w64 = x.astype(np.float64), kernel[0, 0].astype(np.float64)
+  y = np.einsum("bhwc,co->bhwo", x64, w64)
+  g = np.cos(y)
+  want = (np.sum(np.sin(y)), np.einsum("bhwo,co->bhwc", g, w64),
+          np.einsum("bhwc,bhwo->co", x64, g)[None, None])
+  (value, (dx, dkernel)) = tuned(x, kernel)
+  np.testing.assert_allclose(value, want[0], rtol=1e-5)
+  np.testing.assert_allclose(dx, want[1], rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(dkernel, want[2], rtol=1e-4, atol=1e-4)
