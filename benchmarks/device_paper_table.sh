@@ -75,6 +75,10 @@ kill "$watcher" 2>/dev/null
 copy_out
 # At most 8 files come back: the kernels only when this machine built them.
 [ -z "$seeded" ] && tar czf "$OUT/warpcache.tgz" -C /tmp/warpcache . 2>/dev/null
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>&1
+# The card, and the CPUs the input pipeline and the collection's writer really get (a container's
+# quota can be far below nproc).
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+  echo "nproc $(nproc); cgroup cpu.max $(cat /sys/fs/cgroup/cpu.max 2>/dev/null || echo n/a)"
+  lscpu | grep -E "^Model name|^Thread|^Core|^Socket"; } > "$OUT/gpu.txt" 2>&1
 tail -5 "$log"
 exit "$status"
