@@ -27,7 +27,9 @@ also_rows=${ALSO_ROWS:-}
 mkdir -p "$root" /tmp/warpcache
 seeded=$(ls -A /tmp/warpcache)  # Warp kernels unpacked from an earlier $OUT/warpcache.tgz
 copy_out() {
-  cp "$root"/paper_table.* "$OUT"/ 2>/dev/null
+  # By name: not the lock file or a half-written .tmp (at most 8 files come back; the PNG is
+  # left too: `paper_table.py --table_only` remakes it from the JSON).
+  cp "$root"/paper_table.json "$root"/paper_table.md "$OUT"/ 2>/dev/null
   for metrics in "$root"/*/logs/metrics.jsonl; do
     [ -f "$metrics" ] && cp "$metrics" "$OUT/$(basename "$(dirname "$(dirname "$metrics")")")_metrics.jsonl"
   done
@@ -44,31 +46,39 @@ copy_out() {
 (while sleep 15; do copy_out; done) &
 watcher=$!
 start=$(date +%s)
+left() { echo $(( limit - ($(date +%s) - start) )); }
 echo "=== $(date -u) paper_table.py ($limit s) $*" >> "$log"
+# The site's install and the package layout once, before any process runs from the layout;
+# both processes then keep it (RT1_LAYOUT=keep).
+timeout "$limit" bash benchmarks/device_run.sh true >> "$log" 2>&1 || {
+  echo "=== setup failed" >> "$log"; kill "$watcher"; copy_out; exit 1; }
+export RT1_LAYOUT=keep
 if [ -n "$also_rows" ]; then
   export XLA_PYTHON_CLIENT_MEM_FRACTION=0.4
-  repo=$PWD
   (
-    # After the demos are complete and the first process trains (no two writers of the demos;
-    # device_run.sh's package layout is not redone under a running process).
+    # After the demos are complete and the first process trains (no two writers of the demos).
     until [ -f "$root/demos/README.md" ] && compgen -G "$root/*/logs/metrics.jsonl" > /dev/null; do
       sleep 5
-      [ $(( $(date +%s) - start )) -ge "$limit" ] && exit 0
+      [ "$(left)" -gt 0 ] || exit 0
     done
-    left=$(( limit - ($(date +%s) - start) ))
-    echo "=== $(date -u) paper_table.py ($left s) $* --rows=$also_rows" >> "$also_log"
-    cd /tmp/rt1pkg && PYTHONPATH="/tmp/rt1pkg:${PYTHONPATH:-}:/tmp/site" PYTHONUNBUFFERED=1 \
-      JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache WARP_CACHE_PATH=/tmp/warpcache RT1_REPO=$repo \
-      timeout --signal=INT --kill-after=20 "$left" \
-      python "$repo/benchmarks/paper_table.py" --out="$root" "$@" --rows="$also_rows" \
+    also_limit=$(left)
+    [ "$also_limit" -gt 0 ] || exit 0  # timeout 0 would mean no limit
+    echo "=== $(date -u) paper_table.py ($also_limit s) $* --rows=$also_rows" >> "$also_log"
+    timeout --signal=INT --kill-after=20 "$also_limit" bash benchmarks/device_run.sh \
+      python "$PWD/benchmarks/paper_table.py" --out="$root" "$@" --rows="$also_rows" \
       >> "$also_log" 2>&1
     echo "=== paper_table.py (also) exit $?" >> "$also_log"
   ) &
   also=$!
 fi
-timeout --signal=INT --kill-after=20 "$limit" bash benchmarks/device_run.sh \
-  python "$PWD/benchmarks/paper_table.py" --out="$root" "$@" >> "$log" 2>&1
-status=$?
+main_limit=$(left)
+if [ "$main_limit" -gt 0 ]; then
+  timeout --signal=INT --kill-after=20 "$main_limit" bash benchmarks/device_run.sh \
+    python "$PWD/benchmarks/paper_table.py" --out="$root" "$@" >> "$log" 2>&1
+  status=$?
+else
+  status=124
+fi
 [ -n "$also_rows" ] && wait "$also"
 echo "=== paper_table.py exit $status after $(( $(date +%s) - start )) s" >> "$log"
 kill "$watcher" 2>/dev/null

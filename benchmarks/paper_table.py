@@ -116,9 +116,15 @@ def main(argv=None) -> int:
         [paper_table.row_spec(run, args.out, scale, demos_dir, **training) for run in runs])
   except config_checks.ConfigError as e:
     cli.usage_error(str(e))
+  json_path = os.path.join(args.out, "paper_table.json")
   if args.table_only:
-    dataset_dir = rlds_writer.dataset_folder(demos_dir, collect.DATASET_NAME,
-                                             collect.DATASET_VERSION)
+    # The rows' keys hold the demos folder they trained on, wherever the JSON is now.
+    finished = results_cache.finished_rows(json_path)
+    try:
+      dataset_dir = paper_table.trained_demos_dir(finished) or rlds_writer.dataset_folder(
+          demos_dir, collect.DATASET_NAME, collect.DATASET_VERSION)
+    except ValueError as e:
+      cli.usage_error(f"--table_only: {json_path}: {e}")
     data = "the rows of paper_table.json (table rebuilt, nothing run)"
   else:
     os.makedirs(args.out, exist_ok=True)
@@ -135,7 +141,6 @@ def main(argv=None) -> int:
       args.out, "paper_table", tables.run_header("paper_table", args.scale, data),
       paper_table.markdown, chart_title=f"paper table ({args.scale} scale)")
   if args.table_only:
-    finished = results_cache.finished_rows(writer.json_path)
     missing = [s.name for s in specs if results_cache.config_key(s.config) not in finished]
     if missing:
       cli.usage_error(f"--table_only: rows {missing} are not finished in {writer.json_path} "

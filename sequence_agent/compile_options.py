@@ -3,9 +3,9 @@
 On the CPU backend, XLA (jaxlib 0.10) hands every convolution to a YNNPACK library fusion of its
 own (library fusion type ``INDIVIDUAL_CONVOLUTION``, on by default with ``DOT``, ``REDUCE`` and
 ``INDIVIDUAL_DOT``). At the tiny EfficientNet's shapes (1 x 1 convolutions of 8-80 channels over
-48 frames of up to 48 x 48, their input and kernel gradients, the 3 x 3 stem) those fusions took
-64 ms of the tiny train step's 411 ms of kernel time (profiled, summed over the 2 threads),
-against 14 ms for the same convolutions left to XLA's own emitters (Eigen); the whole step was
+48 frames of up to 48 x 48, their input and kernel gradients, the 3 x 3 stem) the convolutions
+took 66.7 ms of the tiny train step's 411 ms of kernel time (profiled, summed over the 2
+threads), against 16.4 ms left to XLA's own emitters (Eigen); the whole step was
 1.03-1.14x faster without them (docs/training.md, "Where the CPU step goes, and YNNPACK's
 convolutions"). :func:`train_step_compiler_options` therefore keeps the other three YNNPACK
 fusion types and drops that one. Only the kernels change: the arithmetic is the

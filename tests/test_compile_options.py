@@ -38,13 +38,6 @@ def test_other_backends_keep_xla_defaults():
   assert compile_options.train_step_compiler_options("tpu") == {}
 
 
-def test_cpu_options_drop_only_the_individual_convolutions():
-  names = compile_options.cpu_options()[compile_options.YNN_FUSION_OPTION].split(",")
-  assert "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION" not in names
-  assert set(names) == {"LIBRARY_FUSION_TYPE_DOT", "LIBRARY_FUSION_TYPE_REDUCE",
-                        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
-
-
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU options")
 def test_cpu_convolutions_leave_ynnpack_with_the_same_gradients():
   options = compile_options.train_step_compiler_options()

@@ -229,8 +229,8 @@ def test_table_only_rewrites_the_table_from_the_json_and_runs_nothing(script, tm
 
   monkeypatch.setattr(collect, "collect_demos", fail)
   monkeypatch.setattr(row_runner, "run_row", fail)
-  # The folder sim.collect writes under <out>/demos, written out by hand.
-  demos = str(tmp_path / "demos" / "classroom_demos" / "1.0.0")
+  # The rows trained elsewhere (the device's /tmp/ptg): the JSON was brought back here.
+  demos = "/tmp/ptg/demos/classroom_demos/1.0.0"
   meta = {}
   for row in ("rt1", "bcz"):
     config = pt.training_config(pt.parse_run(row), row_training.SCALES["cpu"], demos)
@@ -249,3 +249,12 @@ def test_table_only_rewrites_the_table_from_the_json_and_runs_nothing(script, tm
   with pytest.raises(SystemExit):
     script.main(["--scale=cpu", "--rows=rt1,gato", "--table_only", f"--out={tmp_path}"])
   assert "rows ['gato'] are not finished" in capsys.readouterr().err
+
+
+def test_trained_demos_dir_is_the_rows_one_folder():
+  def row(folder):
+    return {"config": {"data": {"datasets": {pt.DEMOS_LABEL: {"dataset": folder}}}}}
+  assert pt.trained_demos_dir({}) is None
+  assert pt.trained_demos_dir({"a": row("/x/1.0.0"), "b": row("/x/1.0.0")}) == "/x/1.0.0"
+  with pytest.raises(ValueError, match="different demo folders"):
+    pt.trained_demos_dir({"a": row("/x/1.0.0"), "b": row("/y/1.0.0")})

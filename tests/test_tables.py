@@ -25,9 +25,13 @@ def test_token_cell():
 
 def test_device_note_names_each_rows_device_only_when_they_differ():
   here = tables.device_name()
-  assert here == f"{jax.devices()[0].device_kind} x {jax.device_count()}"
+  kind, count = here.rsplit(" x ", 1)
+  assert kind == jax.devices()[0].device_kind and int(count) == len(jax.devices())
   same = [{"row": "rt1", "device": here}, {"row": "bcz", "device": here}]
   assert tables.device_note(same, here) == ""
+  elsewhere = [{"row": "rt1", "device": "H100 x 1"}, {"row": "bcz", "device": "H100 x 1"}]
+  assert tables.device_note(elsewhere, here) == (
+      f"Every row was measured on H100 x 1; the header names this run's device ({here}).\n")
   mixed = [{"row": "rt1", "device": "NVIDIA H100 80GB HBM3 x 1"}, {"row": "bcz", "device": here},
            {"row": "gato"}]
   note = tables.device_note(mixed, here)

@@ -106,6 +106,18 @@ def training_config(run: Run, scale: row_training.Scale, dataset_dir: str, *, st
       checkpoint_every=checkpoint_every)
 
 
+def trained_demos_dir(rows: Mapping[str, Mapping[str, Any]]) -> str | None:
+  """The demos folder that the finished ``rows`` (``results_cache.finished_rows``) trained on:
+  their configs' ``data.datasets["demos"].dataset``. A row's key holds that absolute path, so
+  rebuilding the table elsewhere (another ``--out``, another machine) needs it. None without
+  rows; raises ValueError when they trained on different folders."""
+  folders = {r["config"]["data"]["datasets"][DEMOS_LABEL]["dataset"] for r in rows.values()
+             if DEMOS_LABEL in r["config"]["data"]["datasets"]}
+  if len(folders) > 1:
+    raise ValueError(f"the rows trained on different demo folders: {sorted(folders)}")
+  return folders.pop() if folders else None
+
+
 def row_spec(run: Run, out: str, scale: row_training.Scale, dataset_dir: str,
              **training) -> row_runner.RowSpec:
   """``run``'s row in ``<out>/<row>`` (``training``: :func:`training_config`'s overrides)."""

@@ -238,8 +238,9 @@ def run_rows(specs: Sequence[RowSpec], evaluation: Evaluation, writer: tables.Ta
   Returns:
     (the rows, row name -> error of the rows that failed). A failed row (e.g. out of device
     memory) is reported and left out of the JSON; the rows after it still run. The JSON keeps
-    the rows it holds when each row is written (read under ``results_cache.locked``), so
-    processes running other rows into the same table at the same time lose none.
+    the runs it holds when each row is written (read under ``results_cache.locked``), so
+    processes running other rows into the same table at the same time lose none of them (a
+    ``same_as`` row is an alias, not kept: it comes back when a run asks for it).
   """
   finished = results_cache.finished_rows(writer.json_path, keyed_on_evaluation)
   settings = evaluation.settings() if keyed_on_evaluation else None

@@ -37,13 +37,17 @@ def run_header(title: str, scale: str, data: str, argv: Sequence[str] | None = N
 
 
 def device_note(rows: Sequence[Row], current: str) -> str:
-  """A line naming each row's device (its ``device`` entry) when a row was measured on
-  another device than ``current`` (this run's, the header's) or did not record one; "" when
-  every row was measured on ``current``. Times (train wall, inference ms) compare only
+  """A line naming the rows' devices (their ``device`` entries) when a row was measured on
+  another device than ``current`` (this run's, the header's) or did not record one: the one
+  device of them all, else each row's; "" when every row was measured on ``current``. Times (train wall, inference ms) compare only
   between rows of one device; success rates and token metrics do not depend on it."""
   devices = {r["row"]: r.get("device") for r in rows}
   if all(d == current for d in devices.values()):
     return ""
+  distinct = set(devices.values())
+  if len(distinct) == 1 and None not in distinct:
+    return (f"Every row was measured on {distinct.pop()}; the header names this run's device "
+            f"({current}).\n")
   listed = "; ".join(f"{name}: {d or 'not recorded'}" for name, d in devices.items())
   return (f"Rows measured on more than one device ({listed}); the header names this run's. "
           "Times compare only between rows of one device.\n")
