@@ -28,7 +28,19 @@ default: as the config has it). ``--depthwise=grouped,shifted`` runs each config
 each formulation of the EfficientNet's depthwise convolutions
 (``film_efficientnet.depthwise_conv``; default ``auto``: shifted on CPU, grouped elsewhere).
 The step is compiled with the training loop's compiler options
-(``sequence_agent.compile_options``: on CPU, convolutions left to XLA's own emitters).
+(``sequence_agent.compile_options``: on CPU, convolutions left to XLA's own emitters);
+``--xla_options=defaults,library`` runs each configuration with XLA's default options too.
+
+With ``--rounds=N`` (N > 1) every configuration is compiled first, then timed in N rounds that
+each run every configuration's ``--warmup`` untimed and ``--steps`` timed steps, the order
+reversed every other round; a row is the median over its rounds' steps. On a shared or
+throttling CPU this is the fair A/B: a process's first configuration stays slow for several
+steps, and the load drifts between configurations timed one after another. Example (the
+original CPU step against today's default)::
+
+    python benchmarks/train_throughput.py --config=tiny --batch_sizes=8 --image_size=64x80 \
+        --dtypes=float32 --depthwise=grouped,shifted --xla_options=defaults,library \
+        --rounds=8 --steps=2 --warmup=2
 
 Out-of-memory configurations are reported as OOM. Configurations are run small batches first,
 alternating dtypes, until ``--budget_s`` is spent; the rest are reported as skipped.
@@ -78,6 +90,7 @@ class Row:
   batches: str = "synthetic"
   remat: str = "config"
   depthwise: str = "auto"
+  xla: str = "library"
   status: str = "ok"
   step_ms: float = float("nan")
   windows_per_s: float = float("nan")
@@ -130,6 +143,17 @@ def is_oom(error: Exception) -> bool:
   return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "OOM" in text
 
 
+XLA_OPTIONS = ("library", "defaults")
+
+
+def xla_compiler_options(choice: str) -> dict[str, str]:
+  """``compiler_options`` of the step: "library", the training loop's
+  (``compile_options.train_step_compiler_options()``); "defaults", XLA's own (none)."""
+  if choice not in XLA_OPTIONS:
+    raise ValueError(f"xla_options: expected one of {XLA_OPTIONS}, got {choice!r}")
+  return compile_options.train_step_compiler_options() if choice == "library" else {}
+
+
 def timed_steps(step_fn, state, next_batch, steps: int, warmup: int) -> list[float]:
   """Seconds per step of ``steps`` steps after ``warmup`` (each includes ``next_batch()``)."""
   metrics = None
@@ -142,6 +166,30 @@ def timed_steps(step_fn, state, next_batch, steps: int, warmup: int) -> list[flo
     state, metrics = step_fn(state, next_batch())
     jax.block_until_ready(metrics)
     times.append(time.perf_counter() - start)
+  return times
+
+
+@dataclasses.dataclass
+class CompiledRun:
+  """One configuration compiled and ready to time: its row so far and what a step needs."""
+  row: Row
+  step: Any
+  state: Any
+  data: Any
+  flops: float
+
+
+def interleaved_times(runs: list[CompiledRun], rounds: int, steps: int,
+                      warmup: int) -> list[list[float]]:
+  """Seconds of every timed step of each run, over ``rounds`` rounds: a round times every run
+  (``warmup`` untimed steps, then ``steps`` timed ones) in order, every other round in reverse
+  order. Returns one list of ``rounds * steps`` times per run, in ``runs``' order."""
+  times: list[list[float]] = [[] for _ in runs]
+  for round_index in range(rounds):
+    order = range(len(runs)) if round_index % 2 == 0 else reversed(range(len(runs)))
+    for i in order:
+      run = runs[i]
+      times[i] += timed_steps(run.step, run.state, lambda run=run: run.data, steps, warmup)
   return times
 
 
@@ -191,17 +239,18 @@ def pipeline_data_config(config_name: str, data_dir: str, model: Any, batch: int
 
 
 def pipeline_row(setup: TrainSetup, compiled_step: Any, batch: int, steps: int, warmup: int,
-                 data_dir: str, config_name: str) -> Row:
+                 data_dir: str, config_name: str, xla: str = "library") -> Row:
   """The synthetic row's compiled train step fed by the real input pipeline reading
   ``data_dir`` with the ``config_name`` training run's data settings
   (:func:`pipeline_data_config`), placing batches on the same single device (no second
-  compilation)."""
+  compilation); ``xla`` labels the options ``compiled_step`` was compiled with."""
   # The pipeline (tensorflow-datasets) is imported only here: synthetic rows run without it.
   from robotics_transformer.data import pipeline  # pylint: disable=g-import-not-at-top
   from robotics_transformer.train_lib import sharding  # pylint: disable=g-import-not-at-top
   m = setup.model
   data = pipeline_data_config(config_name, data_dir, m, batch)
-  row = Row(m.dtype, batch, batches="pipeline", remat=remat_label(m))
+  row = Row(m.dtype, batch, batches="pipeline", remat=remat_label(m),
+            depthwise=m.get("depthwise_implementation", "auto"), xla=xla)
   mesh = Mesh(np.asarray(jax.devices()[:1]), (sharding.BATCH_AXIS,))
   with pipeline.make_train_iterator(data, mesh=mesh,
                                     batch_axis=sharding.BATCH_AXIS) as iterator:
@@ -226,43 +275,63 @@ def step_flops(lowered: Any) -> float:
   return float((cost or {}).get("flops", float("nan")))
 
 
-def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
-            peak_override: float) -> tuple[Row, Any]:
-  """The synthetic row of one batch size, and its compiled train step (None if OOM)."""
+def compile_run(setup: TrainSetup, batch: int, xla: str = "library") -> CompiledRun | Row:
+  """The train step of ``setup`` at ``batch`` on a synthetic batch, compiled with ``xla``'s
+  options (:func:`xla_compiler_options`); its Row with status "OOM" if it does not fit."""
   m, network, agent, state = setup.model, setup.network, setup.agent, setup.state
-  dtype = m.dtype
-  row = Row(dtype, batch, remat=remat_label(m),
-            depthwise=m.get("depthwise_implementation", "auto"))
-  device = jax.devices()[0]
+  row = Row(m.dtype, batch, remat=remat_label(m),
+            depthwise=m.get("depthwise_implementation", "auto"), xla=xla)
   try:
     data = synthetic_batch(network, m, batch, np.random.default_rng(0))
     compile_start = time.perf_counter()
-    lowered = jax.jit(agent.train_step,
-                      compiler_options=compile_options.train_step_compiler_options()
+    lowered = jax.jit(agent.train_step, compiler_options=xla_compiler_options(xla)
                       ).lower(state, data)
     flops = step_flops(lowered)
     compiled = lowered.compile()
-    row.compile_s = time.perf_counter() - compile_start
-    mem = compiled.memory_analysis()
-    if mem is not None:
-      row.program_gib = (mem.argument_size_in_bytes + mem.output_size_in_bytes
-                         + mem.temp_size_in_bytes) / 2**30
-    times = timed_steps(compiled, state, lambda: data, steps, warmup)
   except Exception as e:  # pylint: disable=broad-except
     if is_oom(e):
       row.status = "OOM"
-      return row, None
+      return row
     raise
+  row.compile_s = time.perf_counter() - compile_start
+  mem = compiled.memory_analysis()
+  if mem is not None:
+    row.program_gib = (mem.argument_size_in_bytes + mem.output_size_in_bytes
+                       + mem.temp_size_in_bytes) / 2**30
+  return CompiledRun(row, compiled, state, data, flops)
+
+
+def finish_row(run: CompiledRun, times: list[float], peak_override: float) -> Row:
+  """``run``'s row completed from its step ``times`` (seconds): median step, windows/s, MFU and
+  the device's peak memory so far."""
+  row, device = run.row, jax.devices()[0]
   step = statistics.median(times)
   row.step_ms = 1e3 * step
-  row.windows_per_s = batch / step
-  row.tflop_per_step = flops / 1e12
-  row.peak_tflops = peak_for(device.device_kind, dtype, peak_override)
-  row.mfu = flops / step / (row.peak_tflops * 1e12)
+  row.windows_per_s = row.batch / step
+  row.tflop_per_step = run.flops / 1e12
+  row.peak_tflops = peak_for(device.device_kind, row.dtype, peak_override)
+  row.mfu = run.flops / step / (row.peak_tflops * 1e12)
   stats = device.memory_stats() or {}
   if "peak_bytes_in_use" in stats:
     row.device_peak_gib = stats["peak_bytes_in_use"] / 2**30
-  return row, compiled
+  return row
+
+
+def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
+            peak_override: float, xla: str = "library") -> tuple[Row, Any]:
+  """The synthetic row of one batch size, timed right after its compile, and its compiled
+  train step (None if OOM)."""
+  run = compile_run(setup, batch, xla)
+  if isinstance(run, Row):
+    return run, None
+  try:
+    times = timed_steps(run.step, run.state, lambda: run.data, steps, warmup)
+  except Exception as e:  # pylint: disable=broad-except
+    if is_oom(e):
+      run.row.status = "OOM"
+      return run.row, None
+    raise
+  return finish_row(run, times, peak_override), run.step
 
 
 def fmt(x: float, spec: str) -> str:
@@ -270,12 +339,12 @@ def fmt(x: float, spec: str) -> str:
 
 
 def table(rows: list[Row]) -> str:
-  header = ("| dtype | batch | batches | remat | depthwise | status | step ms | windows/s "
-            "| TFLOP/step | peak TFLOP/s | MFU | program GiB | device peak GiB |")
-  lines = [header, "|" + " --- |" * 13]
+  header = ("| dtype | batch | batches | remat | depthwise | xla | status | step ms "
+            "| windows/s | TFLOP/step | peak TFLOP/s | MFU | program GiB | device peak GiB |")
+  lines = [header, "|" + " --- |" * 14]
   for r in rows:
     lines.append(f"| {r.dtype} | {r.batch} | {r.batches} | {r.remat} | {r.depthwise} | "
-                 f"{r.status} | "
+                 f"{r.xla} | {r.status} | "
                  f"{fmt(r.step_ms, '.1f')} | {fmt(r.windows_per_s, '.1f')} | "
                  f"{fmt(r.tflop_per_step, '.4g')} | "
                  f"{fmt(r.peak_tflops, '.1f')} | {fmt(100 * r.mfu, '.1f')}"
@@ -293,6 +362,11 @@ def define_flags(fv: flags.FlagValues) -> None:
                     "the config's setting).", flag_values=fv)
   flags.DEFINE_list("depthwise", ["auto"], "auto/grouped/shifted: the EfficientNet's depthwise "
                     "convolution formulation, one run per value.", flag_values=fv)
+  flags.DEFINE_list("xla_options", ["library"], "library/defaults: the training loop's XLA "
+                    "compiler options or XLA's defaults, one run per value.", flag_values=fv)
+  flags.DEFINE_integer("rounds", 1, "Rounds of interleaved timing after every configuration "
+                       "is compiled (1: each timed right after its compile).", lower_bound=1,
+                       flag_values=fv)
   flags.DEFINE_list("batch_sizes", ["32", "64", "128", "256"], "Batch sizes.", flag_values=fv)
   flags.DEFINE_list("dtypes", ["bfloat16", "float32"], "Compute dtypes.", flag_values=fv)
   cli.define_image_size("300x300", "Input image size.", fv)
@@ -308,33 +382,39 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_string("out", "", "Also write the table (markdown) here.", flag_values=fv)
   cli.require_choices("remat_layers", ["config", "off", "on"], fv)
   cli.require_choices("depthwise", ["auto", "grouped", "shifted"], fv)
+  cli.require_choices("xla_options", list(XLA_OPTIONS), fv)
 
 
 def main(argv=None) -> None:
   args = cli.parse_flags(define_flags, argv, __doc__)
+  if args.rounds > 1 and args.data:
+    cli.usage_error(f"--rounds={args.rounds} with --data: the input-pipeline rows are timed "
+                    "once, right after their configuration; pass --rounds=1 (the default)")
   image = args.image_size
   batches = [int(b) for b in args.batch_sizes]
   dtypes = list(args.dtypes)
   remat_values = {"config": None, "off": False, "on": True}
-  remats = list(args.remat_layers)
-  depthwise_values = list(args.depthwise)
+  variants = [(r, d, x) for r in args.remat_layers for d in args.depthwise
+              for x in args.xla_options]
   device = jax.devices()[0]
   pipeline_note = (f" and the input pipeline reading {args.data} (the data settings of "
                    f"training config {args.config})" if args.data else "")
+  timing = (f"median of {args.steps} steps after {args.warmup} warm-up" if args.rounds == 1
+            else f"median of {args.rounds} interleaved rounds of {args.steps} steps, each "
+                 f"after {args.warmup} warm-up (order reversed every other round)")
   title = (f"train_throughput: {datetime.date.today()}, {device.device_kind} "
            f"({jax.device_count()} x {device.platform}), config {args.config}"
            f"{f' row {args.row}' if args.row else ''}, images "
            f"{image[0]} x {image[1]}, T=6, synthetic device-resident batches"
-           f"{pipeline_note}, Adam, "
-           f"median of {args.steps} steps after {args.warmup} warm-up, jax {jax.__version__}")
+           f"{pipeline_note}, Adam, {timing}, jax {jax.__version__}")
   print(title, flush=True)
   start = time.perf_counter()
-  rows, setups = [], {}
+  rows, setups, pending = [], {}, []
   for batch in batches:
     for dtype in dtypes:
-      for remat, depthwise in [(r, d) for r in remats for d in depthwise_values]:
+      for remat, depthwise, xla in variants:
         if time.perf_counter() - start > args.budget_s:
-          rows.append(Row(dtype, batch, remat=remat, depthwise=depthwise,
+          rows.append(Row(dtype, batch, remat=remat, depthwise=depthwise, xla=xla,
                           status="skipped (budget)"))
           continue
         key = (dtype, remat, depthwise)
@@ -345,13 +425,32 @@ def main(argv=None) -> None:
           except ValueError as e:
             cli.usage_error(str(e))
         setup = setups[key]
-        row, compiled_step = measure(setup, batch, args.steps, args.warmup, args.peak_tflops)
+        if args.rounds > 1:
+          run = compile_run(setup, batch, xla)
+          rows.append(run if isinstance(run, Row) else run.row)
+          if not isinstance(run, Row):
+            pending.append(run)
+          print(f"compiled {dtype} batch {batch} {depthwise} xla {xla} "
+                f"({rows[-1].compile_s:.0f} s)", flush=True)
+          continue
+        row, compiled_step = measure(setup, batch, args.steps, args.warmup, args.peak_tflops,
+                                     xla)
         rows.append(row)
         print(table([row]).splitlines()[-1], f"(compile {row.compile_s:.0f} s)", flush=True)
         if args.data and row.status == "ok":
           rows.append(pipeline_row(setup, compiled_step, batch, args.steps, args.warmup,
-                                   args.data, args.config))
+                                   args.data, args.config, xla))
           print(table(rows[-1:]).splitlines()[-1], flush=True)
+  if pending:
+    for run, times in zip(pending, interleaved_times(pending, args.rounds, args.steps,
+                                                     args.warmup)):
+      finish_row(run, times, args.peak_tflops)
+      # The spread between rounds says how far apart two rows must be to differ.
+      medians = [1e3 * statistics.median(times[i:i + args.steps])
+                 for i in range(0, len(times), args.steps)]
+      r = run.row
+      print(f"{r.dtype} batch {r.batch} {r.depthwise} xla {r.xla}: median ms per round "
+            + ", ".join(f"{m:.1f}" for m in medians), flush=True)
   text = (f"#### {title}\n`python benchmarks/train_throughput.py {' '.join(sys.argv[1:])}`"
           f"\n\n{table(rows)}\n")
   print("\n" + text)

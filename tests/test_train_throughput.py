@@ -65,3 +65,34 @@ def test_pipeline_row_reads_with_the_training_configs_data_settings(tt):
     assert data.datasets["data"].dataset == "/data/demos/1.0.0"
     assert (data.batch_size, data.image_height, data.image_width,
             data.time_sequence_length) == (16, 32, 40, 6)
+
+
+def test_interleaved_rounds_alternate_the_order_and_time_only_the_timed_steps(tt):
+  calls = []
+
+  def run(name):
+    def step(state, batch):
+      calls.append(name)
+      return state, jnp.zeros(())
+    return tt.CompiledRun(tt.Row("float32", 2), step, None, name, float("nan"))
+
+  times = tt.interleaved_times([run("a"), run("b"), run("c")], rounds=3, steps=2, warmup=1)
+  # Each round: every run's 1 warm-up + 2 timed steps; rounds 1 and 3 in order, 2 reversed.
+  per_round = ["a"] * 3 + ["b"] * 3 + ["c"] * 3
+  assert calls == per_round + per_round[::-1] + per_round
+  assert [len(t) for t in times] == [6, 6, 6]  # rounds x steps, warm-up steps not timed
+  assert all(t >= 0 for run_times in times for t in run_times)
+
+
+def test_xla_options_choose_the_loops_or_xlas_defaults(tt):
+  assert tt.xla_compiler_options("defaults") == {}
+  assert (tt.xla_compiler_options("library")
+          == tt.compile_options.train_step_compiler_options())
+  with pytest.raises(ValueError, match="xla_options: expected one of"):
+    tt.xla_compiler_options("fast")
+
+
+def test_rounds_with_the_input_pipeline_is_a_usage_error(tt, capsys):
+  with pytest.raises(SystemExit):
+    tt.main(["--config=tiny", "--rounds=2", "--data=/tmp/x"])
+  assert "--rounds=2 with --data" in capsys.readouterr().err
