@@ -183,13 +183,20 @@ def interleaved_times(runs: list[CompiledRun], rounds: int, steps: int,
                       warmup: int) -> list[list[float]]:
   """Seconds of every timed step of each run, over ``rounds`` rounds: a round times every run
   (``warmup`` untimed steps, then ``steps`` timed ones) in order, every other round in reverse
-  order. Returns one list of ``rounds * steps`` times per run, in ``runs``' order."""
+  order. Returns one list of ``rounds * steps`` times per run, in ``runs``' order; a run that
+  runs out of memory gets status "OOM" and is left out of later rounds."""
   times: list[list[float]] = [[] for _ in runs]
+  active = list(range(len(runs)))
   for round_index in range(rounds):
-    order = range(len(runs)) if round_index % 2 == 0 else reversed(range(len(runs)))
-    for i in order:
+    for i in list(active if round_index % 2 == 0 else active[::-1]):
       run = runs[i]
-      times[i] += timed_steps(run.step, run.state, lambda run=run: run.data, steps, warmup)
+      try:
+        times[i] += timed_steps(run.step, run.state, lambda run=run: run.data, steps, warmup)
+      except Exception as e:  # pylint: disable=broad-except
+        if not is_oom(e):
+          raise
+        run.row.status = "OOM"
+        active.remove(i)
   return times
 
 
@@ -444,6 +451,8 @@ def main(argv=None) -> None:
   if pending:
     for run, times in zip(pending, interleaved_times(pending, args.rounds, args.steps,
                                                      args.warmup)):
+      if run.row.status != "ok":
+        continue
       finish_row(run, times, args.peak_tflops)
       # The spread between rounds says how far apart two rows must be to differ.
       medians = [1e3 * statistics.median(times[i:i + args.steps])

@@ -96,3 +96,21 @@ def test_rounds_with_the_input_pipeline_is_a_usage_error(tt, capsys):
   with pytest.raises(SystemExit):
     tt.main(["--config=tiny", "--rounds=2", "--data=/tmp/x"])
   assert "--rounds=2 with --data" in capsys.readouterr().err
+
+
+def test_a_run_out_of_memory_is_marked_and_left_out_of_later_rounds(tt):
+  calls = []
+
+  def run(name, fails=False):
+    def step(state, batch):
+      calls.append(name)
+      if fails:
+        raise RuntimeError("RESOURCE_EXHAUSTED: out of memory allocating 9 GiB")
+      return state, jnp.zeros(())
+    return tt.CompiledRun(tt.Row("float32", 2), step, None, name, float("nan"))
+
+  runs = [run("a"), run("big", fails=True), run("c")]
+  times = tt.interleaved_times(runs, rounds=2, steps=1, warmup=0)
+  assert calls == ["a", "big", "c", "c", "a"]  # round 2 reversed, without "big"
+  assert [r.row.status for r in runs] == ["ok", "OOM", "ok"]
+  assert [len(t) for t in times] == [2, 0, 2]
