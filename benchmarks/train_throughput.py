@@ -331,13 +331,9 @@ def measure(setup: TrainSetup, batch: int, steps: int, warmup: int,
   run = compile_run(setup, batch, xla)
   if isinstance(run, Row):
     return run, None
-  try:
-    times = timed_steps(run.step, run.state, lambda: run.data, steps, warmup)
-  except Exception as e:  # pylint: disable=broad-except
-    if is_oom(e):
-      run.row.status = "OOM"
-      return run.row, None
-    raise
+  (times,) = interleaved_times([run], 1, steps, warmup)
+  if run.row.status != "ok":
+    return run.row, None
   return finish_row(run, times, peak_override), run.step
 
 

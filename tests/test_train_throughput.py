@@ -67,16 +67,21 @@ def test_pipeline_row_reads_with_the_training_configs_data_settings(tt):
             data.time_sequence_length) == (16, 32, 40, 6)
 
 
+def fake_run(tt, name, calls, fails=False):
+  """A compiled run whose step appends ``name`` to ``calls`` (and runs out of memory if
+  ``fails``)."""
+  def step(state, batch):
+    calls.append(name)
+    if fails:
+      raise RuntimeError("RESOURCE_EXHAUSTED: out of memory allocating 9 GiB")
+    return state, jnp.zeros(())
+  return tt.CompiledRun(tt.Row("float32", 2), step, None, name, float("nan"))
+
+
 def test_interleaved_rounds_alternate_the_order_and_time_only_the_timed_steps(tt):
   calls = []
-
-  def run(name):
-    def step(state, batch):
-      calls.append(name)
-      return state, jnp.zeros(())
-    return tt.CompiledRun(tt.Row("float32", 2), step, None, name, float("nan"))
-
-  times = tt.interleaved_times([run("a"), run("b"), run("c")], rounds=3, steps=2, warmup=1)
+  runs = [fake_run(tt, name, calls) for name in ("a", "b", "c")]
+  times = tt.interleaved_times(runs, rounds=3, steps=2, warmup=1)
   # Each round: every run's 1 warm-up + 2 timed steps; rounds 1 and 3 in order, 2 reversed.
   per_round = ["a"] * 3 + ["b"] * 3 + ["c"] * 3
   assert calls == per_round + per_round[::-1] + per_round
@@ -100,16 +105,8 @@ def test_rounds_with_the_input_pipeline_is_a_usage_error(tt, capsys):
 
 def test_a_run_out_of_memory_is_marked_and_left_out_of_later_rounds(tt):
   calls = []
-
-  def run(name, fails=False):
-    def step(state, batch):
-      calls.append(name)
-      if fails:
-        raise RuntimeError("RESOURCE_EXHAUSTED: out of memory allocating 9 GiB")
-      return state, jnp.zeros(())
-    return tt.CompiledRun(tt.Row("float32", 2), step, None, name, float("nan"))
-
-  runs = [run("a"), run("big", fails=True), run("c")]
+  runs = [fake_run(tt, "a", calls), fake_run(tt, "big", calls, fails=True),
+          fake_run(tt, "c", calls)]
   times = tt.interleaved_times(runs, rounds=2, steps=1, warmup=0)
   assert calls == ["a", "big", "c", "c", "a"]  # round 2 reversed, without "big"
   assert [r.row.status for r in runs] == ["ok", "OOM", "ok"]

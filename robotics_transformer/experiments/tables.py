@@ -39,8 +39,9 @@ def run_header(title: str, scale: str, data: str, argv: Sequence[str] | None = N
 def device_note(rows: Sequence[Row], current: str) -> str:
   """A line naming the rows' devices (their ``device`` entries) when a row was measured on
   another device than ``current`` (this run's, the header's) or did not record one: the one
-  device of them all, else each row's; "" when every row was measured on ``current``. Times (train wall, inference ms) compare only
-  between rows of one device; success rates and token metrics do not depend on it."""
+  device of them all, else each row's; "" when every row was measured on ``current``. Times
+  (train wall, inference ms) compare only between rows of one device; success rates and token
+  metrics do not depend on it."""
   devices = {r["row"]: r.get("device") for r in rows}
   if all(d == current for d in devices.values()):
     return ""
