@@ -7,12 +7,22 @@ with ``--sim``, the evaluation loop's control steps/s (policy + physics + render
     python benchmarks/policy_latency.py --out=/tmp/policy_latency.md
     python benchmarks/policy_latency.py --sim --out=/tmp/policy_latency.md
 
-Per (dtype, mode, batch): p50 / p90 of the per-step wall time (each step ends with
-``block_until_ready``; warm-up steps first, the state carried from step to step) and the
-throughput batch / p50. Before timing, the three modes' actions are checked equal on a short
-episode (the table says whether they were). Needs jax, flax, numpy and ml_collections; the
-``--sim`` part also mujoco/mjx/warp, tqdm and imageio. Random weights (latency does not depend
-on their values).
+Per (dtype, batch norm, command buffers, mode, batch): p50 / p90 of the per-step wall time
+(each step ends with ``block_until_ready``; warm-up steps first, the state carried from step to
+step) and the throughput batch / p50. Before timing, the timed modes' actions are checked equal
+to the cached policy's on a short episode (the table says whether they were).
+
+Two inference levers of issue 20 are axes: ``--batch_norm=unfolded,folded`` (the EfficientNet's
+BatchNorms folded into its convolutions, ``SequencePolicy(fold_batch_norm=True)``; the table
+gives the share of the episode's action tokens equal to the unfolded policy's) and
+``--command_buffers=defaults,off,all`` (XLA's CUDA-graph settings,
+``compile_options.command_buffer_options``; GPU only, XLA:CPU ignores them)::
+
+    python benchmarks/policy_latency.py --dtypes=bfloat16 --batch_sizes=1,256 --modes=cached \
+        --batch_norm=unfolded,folded --command_buffers=defaults,off,all --out=/tmp/levers.md
+
+Needs jax, flax, numpy and ml_collections; the ``--sim`` part also mujoco/mjx/warp, tqdm and
+imageio. Random weights (latency does not depend on their values).
 """
 
 from __future__ import annotations
@@ -31,13 +41,17 @@ import numpy as np
 from absl import flags
 
 from robotics_transformer import cli, configs, models, specs
+from robotics_transformer.sequence_agent import compile_options
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, random_observation
 
 MODES = ("cached", "rewindow", "sequential")
+BATCH_NORMS = ("unfolded", "folded")
 
 
-def make_steppers(policy: SequencePolicy) -> dict[str, Callable]:
-  """mode -> jitted ``(variables, carry, observation) -> (tokens, carry)``."""
+def make_steppers(policy: SequencePolicy, xla_options: dict[str, str] | None = None
+                  ) -> dict[str, Callable]:
+  """mode -> jitted ``(variables, carry, observation) -> (tokens, carry)``, compiled with
+  ``xla_options`` (``compiler_options`` of ``jax.jit``)."""
   net = policy.network
   t_len = net.time_sequence_length
 
@@ -60,8 +74,9 @@ def make_steppers(policy: SequencePolicy) -> dict[str, Callable]:
     _, state, aux = net.apply(variables, obs, state, per_token=True, method="infer_step")
     return aux["action_tokens"], state
 
-  return {"cached": jax.jit(cached), "rewindow": jax.jit(rewindow),
-          "sequential": jax.jit(sequential)}
+  return {name: jax.jit(fn, compiler_options=xla_options or None)
+          for name, fn in (("cached", cached), ("rewindow", rewindow),
+                           ("sequential", sequential))}
 
 
 def initial_carry(policy: SequencePolicy, mode: str, batch: int):
@@ -70,22 +85,24 @@ def initial_carry(policy: SequencePolicy, mode: str, batch: int):
   return policy.initial_state(batch)
 
 
-def modes_agree(policy: SequencePolicy, steppers, steps: int) -> bool:
-  """Do the three modes give the same action tokens over a full window (batch 1, so the
-  batch-1 timing reuses the compiled programs)?
+def episode_tokens(policy: SequencePolicy, steppers, steps: int, modes
+                   ) -> dict[str, np.ndarray]:
+  """mode -> its action tokens [steps - T + 1, 1, A] on one random episode of ``steps`` frames,
+  for "cached" and ``modes`` (batch 1, so the batch-1 timing reuses the compiled programs).
 
   ``rewindow`` starts from a window of zero frames, so it matches the cache only once the
-  window holds ``T`` real frames: compare from step ``T - 1`` on.
+  window holds ``T`` real frames: the tokens start at step ``T - 1``.
   """
   outs = {}
-  for mode, fn in steppers.items():
+  for mode in ["cached"] + [m for m in modes if m != "cached"]:
+    fn = steppers[mode]
     carry = initial_carry(policy, mode, 1)
     seq = []
     for i in range(steps):
       tokens, carry = fn(policy.variables, carry, random_observation(policy, 1, seed=i))
       seq.append(np.asarray(tokens))
     outs[mode] = np.stack(seq)[policy.time_sequence_length - 1:]
-  return all(np.array_equal(outs["cached"], v) for v in outs.values())
+  return outs
 
 
 def time_mode(fn, variables, carry, obs, warmup: int, iters: int, budget_s: float):
@@ -106,34 +123,47 @@ def time_mode(fn, variables, carry, obs, warmup: int, iters: int, budget_s: floa
 
 
 def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iters: int,
-                 budget_s: float):
+                 budget_s: float, batch_norms=("unfolded",), command_buffers=("defaults",)):
+  """One row per (dtype, batch norm, command buffers, mode, batch) (module docstring)."""
   config = configs.get_config(config_name)
   network = models.build_network(config.model)
   variables = jax.jit(lambda r: models.init_variables(network, config.model, r))(
       jax.random.PRNGKey(0))
+  steps = config.model.time_sequence_length + 2
   rows = []
   for dtype in dtypes:
-    policy = SequencePolicy(config, variables, dtype=dtype)
-    steppers = make_steppers(policy)
-    agree = modes_agree(policy, steppers, policy.time_sequence_length + 2)
-    print(f"[{dtype}] modes agree: {agree}", flush=True)
-    for mode in modes:
-      for batch in batches if mode == "cached" else compare_batches:
-        try:
-          t = time_mode(steppers[mode], policy.variables, initial_carry(policy, mode, batch),
-                        random_observation(policy, batch), warmup=3, iters=iters,
-                        budget_s=budget_s)
-        except Exception as e:  # pylint: disable=broad-except  (OOM at large batches)
-          rows.append({"dtype": dtype, "mode": mode, "batch": batch, "error":
-                       f"{type(e).__name__}: {str(e).splitlines()[0][:80]}",
-                       "modes_agree": agree})
-          print(rows[-1], flush=True)
-          continue
-        p50, p90 = np.percentile(t, 50), np.percentile(t, 90)
-        rows.append({"dtype": dtype, "mode": mode, "batch": batch, "steps": len(t),
-                     "p50_ms": 1e3 * p50, "p90_ms": 1e3 * p90, "obs_per_s": batch / p50,
-                     "modes_agree": agree})
-        print(rows[-1], flush=True)
+    reference = None  # the unfolded policy's cached tokens on the check episode
+    for batch_norm in batch_norms:
+      policy = SequencePolicy(config, variables, dtype=dtype,
+                              fold_batch_norm=batch_norm == "folded")
+      for buffers in command_buffers:
+        steppers = make_steppers(policy, compile_options.command_buffer_options(buffers))
+        tokens = episode_tokens(policy, steppers, steps, modes)
+        agree = all(np.array_equal(tokens["cached"], v) for v in tokens.values())
+        if batch_norm == "unfolded" and reference is None:
+          reference = tokens["cached"]
+        same = (float(np.mean(tokens["cached"] == reference)) if reference is not None
+                else None)
+        base = {"dtype": dtype, "batch_norm": batch_norm, "command_buffers": buffers,
+                "modes_agree": agree, "tokens_as_unfolded": same}
+        print(f"[{dtype} {batch_norm} {buffers}] modes agree: {agree}; tokens as unfolded: "
+              f"{same}", flush=True)
+        for mode in modes:
+          for batch in batches if mode == "cached" else compare_batches:
+            row = dict(base, mode=mode, batch=batch)
+            try:
+              t = time_mode(steppers[mode], policy.variables,
+                            initial_carry(policy, mode, batch),
+                            random_observation(policy, batch), warmup=3, iters=iters,
+                            budget_s=budget_s)
+            except Exception as e:  # pylint: disable=broad-except  (OOM at large batches)
+              row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:80]}"
+            else:
+              p50, p90 = np.percentile(t, 50), np.percentile(t, 90)
+              row.update(steps=len(t), p50_ms=1e3 * p50, p90_ms=1e3 * p90,
+                         obs_per_s=batch / p50)
+            rows.append(row)
+            print(row, flush=True)
   return rows
 
 
@@ -171,18 +201,26 @@ def sim_rows(config_name: str, worlds: int, steps: int):
 
 
 def markdown(rows, sims, header: str) -> str:
-  lines = [header, "", "| dtype | mode | batch | p50 ms | p90 ms | obs/s | steps timed |",
-           "| --- | --- | --- | --- | --- | --- | --- |"]
+  lines = [header, "", "| dtype | batch norm | command buffers | mode | batch | p50 ms | p90 ms "
+           "| obs/s | steps timed |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for r in rows:
+    lead = (f"| {r['dtype']} | {r['batch_norm']} | {r['command_buffers']} | {r['mode']} | "
+            f"{r['batch']} |")
     if "error" in r:
-      lines.append(f"| {r['dtype']} | {r['mode']} | {r['batch']} | {r['error']} | | | |")
+      lines.append(f"{lead} {r['error']} | | | |")
     else:
-      lines.append(f"| {r['dtype']} | {r['mode']} | {r['batch']} | {r['p50_ms']:.2f} | "
-                   f"{r['p90_ms']:.2f} | {r['obs_per_s']:.0f} | {r['steps']} |")
-  agree = sorted({(r["dtype"], r["modes_agree"]) for r in rows})
+      lines.append(f"{lead} {r['p50_ms']:.2f} | {r['p90_ms']:.2f} | {r['obs_per_s']:.0f} | "
+                   f"{r['steps']} |")
+  checks = sorted({(r["dtype"], r["batch_norm"], r["command_buffers"], r["modes_agree"],
+                    r["tokens_as_unfolded"]) for r in rows}, key=str)
   lines.append("")
-  lines.append("Modes give identical action tokens: " +
-               ", ".join(f"{d}: {a}" for d, a in agree))
+  lines.append(f"Modes {', '.join(sorted({r['mode'] for r in rows}))} give identical action "
+               "tokens: " + ", ".join(
+      f"{d} {b} {c}: {a}" for d, b, c, a, _ in checks))
+  folded = [(d, c, t) for d, b, c, _, t in checks if b == "folded" and t is not None]
+  if folded:
+    lines.append("Folded policy's check-episode tokens equal to the unfolded policy's: " +
+                 ", ".join(f"{d} {c}: {100 * t:.1f}%" for d, c, t in folded))
   if sims:
     lines += ["", "| evaluation loop | worlds | steps | control steps/s |", "| --- | --- | --- | --- |"]
     lines += [f"| {s['agent']} + physics + render | {s['worlds']} | {s['steps']} | "
@@ -199,6 +237,10 @@ def define_flags(fv: flags.FlagValues) -> None:
   flags.DEFINE_list("compare_batch_sizes", ["1", "64"], "Batches of the rewindow/sequential "
                     "modes (each batch is a compile).", flag_values=fv)
   flags.DEFINE_list("modes", list(MODES), "Policy modes.", flag_values=fv)
+  flags.DEFINE_list("batch_norm", ["unfolded"], "unfolded/folded: the EfficientNet's "
+                    "BatchNorms as trained, or folded into its convolutions.", flag_values=fv)
+  flags.DEFINE_list("command_buffers", ["defaults"], "defaults/off/all: XLA's command buffers "
+                    "(CUDA graphs; GPU only).", flag_values=fv)
   flags.DEFINE_integer("iters", 100, "Timed steps per cell (at most).", lower_bound=1,
                        flag_values=fv)
   flags.DEFINE_float("budget_s", 4.0, "Timing budget per cell (seconds).", lower_bound=0.0,
@@ -209,6 +251,8 @@ def define_flags(fv: flags.FlagValues) -> None:
                        lower_bound=1, flag_values=fv)
   flags.DEFINE_string("out", None, "Write the table (and a .json next to it).", flag_values=fv)
   cli.require_choices("modes", MODES, fv)
+  cli.require_choices("batch_norm", BATCH_NORMS, fv)
+  cli.require_choices("command_buffers", compile_options.COMMAND_BUFFER_CHOICES, fv)
 
 
 def main(argv=None) -> int:
@@ -221,7 +265,7 @@ def main(argv=None) -> int:
             f"{' '.join(sys.argv[1:] if argv is None else argv)}`")
   rows = latency_rows(args.config, list(args.dtypes), [int(b) for b in args.batch_sizes],
                       [int(b) for b in args.compare_batch_sizes], modes, args.iters,
-                      args.budget_s)
+                      args.budget_s, list(args.batch_norm), list(args.command_buffers))
   sims = sim_rows(args.config, args.num_worlds, args.sim_steps) if args.sim else []
   text = markdown(rows, sims, header)
   print(text)

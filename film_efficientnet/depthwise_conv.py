@@ -83,7 +83,8 @@ def resolve_implementation(impl: str) -> str:
 
 
 class DepthwiseConv(nn.Module):
-  """Depthwise convolution without bias, parameter ``kernel`` [k, k, 1, C].
+  """Depthwise convolution, parameter ``kernel`` [k, k, 1, C] (and ``bias`` [C] with
+  ``use_bias``).
 
   Attributes:
     kernel_size: k.
@@ -91,6 +92,8 @@ class DepthwiseConv(nn.Module):
     padding: "SAME" or "VALID".
     kernel_init: initialiser of the [k, k, 1, C] kernel.
     implementation: "auto", "grouped" or "shifted" (module docstring).
+    use_bias: add a learned per-channel bias (zeros at init); Keras' layer in EfficientNet has
+      none, a BatchNorm folded into the kernel needs one.
     dtype: computation dtype (None: the input's); the kernel is stored float32.
   """
 
@@ -99,6 +102,7 @@ class DepthwiseConv(nn.Module):
   padding: str = "SAME"
   kernel_init: Callable[..., Any] = nn.initializers.lecun_normal()
   implementation: str = "auto"
+  use_bias: bool = False
   dtype: Any = None
 
   @nn.compact
@@ -111,5 +115,9 @@ class DepthwiseConv(nn.Module):
     dtype = self.dtype or jnp.result_type(x.dtype, kernel.dtype)
     x, kernel = x.astype(dtype), kernel.astype(dtype)
     if resolve_implementation(self.implementation) == "shifted":
-      return depthwise_shifted(x, kernel, self.strides, self.padding)
-    return depthwise_grouped(x, kernel, self.strides, self.padding)
+      y = depthwise_shifted(x, kernel, self.strides, self.padding)
+    else:
+      y = depthwise_grouped(x, kernel, self.strides, self.padding)
+    if self.use_bias:
+      y = y + self.param("bias", nn.initializers.zeros, (x.shape[-1],), jnp.float32).astype(dtype)
+    return y

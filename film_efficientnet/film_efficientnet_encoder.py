@@ -23,6 +23,9 @@ Behaviour mirrored from the original (see ``shared/reference/rt1_architecture.md
 * FiLM (``FilmConditioning``) after every block, after the residual add.
 * The depthwise convolution is :class:`~robotics_transformer.film_efficientnet.depthwise_conv.
   DepthwiseConv` (same parameters as ``nn.Conv``; a faster formulation on the CPU backend).
+* ``fold_batch_norm`` (inference only, not in the original): every BatchNorm is folded into the
+  convolution before it, which then has a bias; the variables are those of
+  ``batch_norm_folding.fold_batch_norm``. Same outputs up to float rounding.
 
 Flax module names follow the Keras layer names (``stem_conv``, ``block2a/dwconv``, ...), which
 the Keras and TF-checkpoint converters rely on; ``block_layout`` lists the blocks in the order
@@ -167,6 +170,20 @@ def _batch_norm(name: str, train: bool, dtype, momentum: float = BN_MOMENTUM) ->
                       dtype=dtype, name=name)
 
 
+def _normalize(x: jax.Array, name: str, train: bool, dtype, momentum: float,
+               folded: bool) -> jax.Array:
+  """BatchNorm ``name``, or nothing when it is folded into the convolution before it."""
+  if folded:
+    return x
+  return _batch_norm(name, train, dtype, momentum)(x)
+
+
+def _check_folding(module: str, folded: bool, train: bool) -> None:
+  if folded and train:
+    raise ValueError(f"{module}(fold_batch_norm=True) is for inference: train=True needs the "
+                     "BatchNorm layers (build the network without fold_batch_norm)")
+
+
 def _pad_stride2(x: jax.Array, kernel_size: int) -> jax.Array:
   before, after = keras_stride2_padding(kernel_size)
   return jnp.pad(x, ((0, 0), (before, after), (before, after), (0, 0)))
@@ -179,26 +196,31 @@ class MBConvBlock(nn.Module):
   padding: str = "keras"
   batch_norm_momentum: float = BN_MOMENTUM
   depthwise_implementation: str = "auto"
+  fold_batch_norm: bool = False
   dtype: Any = None
 
   @nn.compact
   def __call__(self, inputs: jax.Array, train: bool = False) -> jax.Array:
+    _check_folding("MBConvBlock", self.fold_batch_norm, train)
     s = self.spec
+    folded = self.fold_batch_norm
+    norm = lambda x, name: _normalize(x, name, train, self.dtype, self.batch_norm_momentum,
+                                      folded)
     filters = s.expanded_filters
     x = inputs
     if s.expand_ratio != 1:
-      x = nn.Conv(filters, (1, 1), padding="SAME", use_bias=False, kernel_init=conv_kernel_init(),
-                  dtype=self.dtype, name="expand_conv")(x)
-      x = nn.swish(_batch_norm("expand_bn", train, self.dtype, self.batch_norm_momentum)(x))
+      x = nn.Conv(filters, (1, 1), padding="SAME", use_bias=folded,
+                  kernel_init=conv_kernel_init(), dtype=self.dtype, name="expand_conv")(x)
+      x = nn.swish(norm(x, "expand_bn"))
     if s.strides == 2 and self.padding == "keras":
       x = _pad_stride2(x, s.kernel_size)
       padding = "VALID"
     else:
       padding = "SAME"
     x = DepthwiseConv(s.kernel_size, s.strides, padding, kernel_init=depthwise_kernel_init(),
-                      implementation=self.depthwise_implementation, dtype=self.dtype,
-                      name="dwconv")(x)
-    x = nn.swish(_batch_norm("bn", train, self.dtype, self.batch_norm_momentum)(x))
+                      implementation=self.depthwise_implementation, use_bias=folded,
+                      dtype=self.dtype, name="dwconv")(x)
+    x = nn.swish(norm(x, "bn"))
     if 0 < s.se_ratio <= 1:
       se = jnp.mean(x, axis=(1, 2), keepdims=True)
       se = nn.Conv(s.se_filters, (1, 1), kernel_init=conv_kernel_init(), dtype=self.dtype,
@@ -207,9 +229,9 @@ class MBConvBlock(nn.Module):
       se = nn.Conv(filters, (1, 1), kernel_init=conv_kernel_init(), dtype=self.dtype,
                    name="se_expand")(se)
       x = x * nn.sigmoid(se)
-    x = nn.Conv(s.filters_out, (1, 1), padding="SAME", use_bias=False,
+    x = nn.Conv(s.filters_out, (1, 1), padding="SAME", use_bias=folded,
                 kernel_init=conv_kernel_init(), dtype=self.dtype, name="project_conv")(x)
-    x = _batch_norm("project_bn", train, self.dtype, self.batch_norm_momentum)(x)
+    x = norm(x, "project_bn")
     if s.has_residual:
       if s.drop_rate > 0:
         # Per-sample drop-connect: Keras Dropout with noise_shape (None, 1, 1, 1).
@@ -233,6 +255,7 @@ class EfficientNet(nn.Module):
     padding: stride-2 padding, "keras" (the original) or "same" (RT-1-X); see the module doc.
     batch_norm_momentum: decay of the BatchNorm moving statistics (Keras' 0.99 by default).
     depthwise_implementation: ``DepthwiseConv``'s formulation ("auto", "grouped", "shifted").
+    fold_batch_norm: BatchNorms folded into the convolutions (inference only; module doc).
     dtype: computation dtype; parameters stay float32.
   """
 
@@ -243,11 +266,13 @@ class EfficientNet(nn.Module):
   padding: str = "keras"
   batch_norm_momentum: float = BN_MOMENTUM
   depthwise_implementation: str = "auto"
+  fold_batch_norm: bool = False
   dtype: Any = None
 
   @nn.compact
   def __call__(self, images: jax.Array, context: jax.Array | None = None,
                train: bool = False) -> jax.Array:
+    _check_folding("EfficientNet", self.fold_batch_norm, train)
     if images.ndim != 4 or images.shape[-1] != 3:
       raise ValueError(f"EfficientNet: images must be [B, H, W, 3], got {images.shape}")
     if self.include_film and context is None:
@@ -264,23 +289,24 @@ class EfficientNet(nn.Module):
       x = x.astype(self.dtype)
     if self.padding == "keras":
       x = _pad_stride2(x, 3)
+    folded = self.fold_batch_norm
     x = nn.Conv(round_filters(32, self.width_coefficient), (3, 3), strides=(2, 2),
-                padding="VALID" if self.padding == "keras" else "SAME", use_bias=False,
+                padding="VALID" if self.padding == "keras" else "SAME", use_bias=folded,
                 kernel_init=conv_kernel_init(),
                 dtype=self.dtype, name="stem_conv")(x)
-    x = nn.swish(_batch_norm("stem_bn", train, self.dtype, self.batch_norm_momentum)(x))
+    x = nn.swish(_normalize(x, "stem_bn", train, self.dtype, self.batch_norm_momentum, folded))
     for spec in block_layout(self.width_coefficient, self.depth_coefficient,
                              self.drop_connect_rate):
       x = MBConvBlock(spec, self.padding, self.batch_norm_momentum,
-                      self.depthwise_implementation, dtype=self.dtype,
+                      self.depthwise_implementation, folded, dtype=self.dtype,
                       name=spec.name)(x, train=train)
       if self.include_film:
         x = FilmConditioning(spec.filters_out, dtype=self.dtype,
                              name=f"{spec.name}_film")(x, context)
     x = nn.Conv(round_filters(1280, self.width_coefficient), (1, 1), padding="SAME",
-                use_bias=False, kernel_init=conv_kernel_init(), dtype=self.dtype,
+                use_bias=folded, kernel_init=conv_kernel_init(), dtype=self.dtype,
                 name="top_conv")(x)
-    return nn.swish(_batch_norm("top_bn", train, self.dtype, self.batch_norm_momentum)(x))
+    return nn.swish(_normalize(x, "top_bn", train, self.dtype, self.batch_norm_momentum, folded))
 
 
 def efficientnet(variant: str = "b3", **kwargs) -> EfficientNet:

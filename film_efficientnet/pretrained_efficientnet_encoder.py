@@ -41,6 +41,8 @@ class EfficientNetEncoder(nn.Module):
     padding: the EfficientNet's stride-2 padding, "keras" (RT-1) or "same" (RT-1-X).
     batch_norm_momentum: the EfficientNet's BatchNorm decay (Keras' 0.99 by default).
     depthwise_implementation: the EfficientNet's depthwise formulation (compute only).
+    fold_batch_norm: the EfficientNet's BatchNorms folded into its convolutions (inference
+      only; ``batch_norm_folding``).
     weights: optional path of a converted ImageNet checkpoint (see
       ``convert_keras``); used by ``init`` when this module is the top-level module, and by
       ``load_pretrained_efficientnet`` for a network that contains it.
@@ -56,6 +58,7 @@ class EfficientNetEncoder(nn.Module):
   padding: str = "keras"
   batch_norm_momentum: float = BN_MOMENTUM
   depthwise_implementation: str = "auto"
+  fold_batch_norm: bool = False
   weights: str | None = None
   dtype: Any = None
 
@@ -79,7 +82,7 @@ class EfficientNetEncoder(nn.Module):
                        drop_connect_rate=self.drop_connect_rate, padding=self.padding,
                        batch_norm_momentum=self.batch_norm_momentum,
                        depthwise_implementation=self.depthwise_implementation,
-                       dtype=self.dtype, name="net")
+                       fold_batch_norm=self.fold_batch_norm, dtype=self.dtype, name="net")
     features = net(x, context if self.early_film else None, train=train)
     if context is not None:
       features = nn.Conv(self.output_channels, (1, 1), padding="SAME", use_bias=False,

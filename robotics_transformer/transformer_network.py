@@ -174,6 +174,9 @@ class TransformerNetwork(nn.Module):
       training configs use less so short runs evaluate with statistics that fit the weights).
     depthwise_implementation: the EfficientNet's depthwise convolution formulation ("auto",
       "grouped", "shifted"; ``film_efficientnet.depthwise_conv``; compute only).
+    fold_batch_norm: the EfficientNet's BatchNorms folded into its convolutions, for inference
+      only (``film_efficientnet.batch_norm_folding``; its variables differ: see
+      ``SequencePolicy(fold_batch_norm=True)``).
     dtype: computation dtype (None: float32); parameters stay float32.
   """
 
@@ -203,6 +206,7 @@ class TransformerNetwork(nn.Module):
   float_decoding: str = "bin_lower_edge"
   batch_norm_momentum: float = BN_MOMENTUM
   depthwise_implementation: str = "auto"
+  fold_batch_norm: bool = False
   dtype: Any = None
 
   # ---- static structure (usable on an unbound module) ----
@@ -269,7 +273,8 @@ class TransformerNetwork(nn.Module):
         model_variant=self.image_model_variant, resolution=self.image_resolution,
         drop_connect_rate=self.drop_connect_rate, padding=self.image_padding,
         batch_norm_momentum=self.batch_norm_momentum,
-        depthwise_implementation=self.depthwise_implementation, dtype=self.dtype)
+        depthwise_implementation=self.depthwise_implementation,
+        fold_batch_norm=self.fold_batch_norm, dtype=self.dtype)
     self.action_token_emb = nn.Dense(self.token_embedding_size, dtype=self.dtype)
     self.transformer = Transformer(
         num_layers=self.num_layers, layer_size=self.layer_size, num_heads=self.num_heads,

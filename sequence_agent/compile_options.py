@@ -13,6 +13,11 @@ same up to float summation order.
 
 An XLA that does not know the option or its values (another jaxlib) gets no options, so the
 step compiles with that XLA's defaults.
+
+On GPU backends, :func:`command_buffer_options` names the settings of XLA's command buffers (CUDA
+graphs: a run of kernels recorded once and launched as one graph), the lever for a policy step
+whose time goes to launching hundreds of small kernels (issue 20). They change which kernels are
+recorded into graphs, not what the kernels compute.
 """
 
 from __future__ import annotations
@@ -43,6 +48,33 @@ def _accepted_on_cpu() -> bool:
     # An XLA without the option or its enum values (INVALID_ARGUMENT, type varies by version).
     return False
   return True
+
+
+COMMAND_BUFFER_OPTION = "xla_gpu_enable_command_buffer"
+MIN_GRAPH_SIZE_OPTION = "xla_gpu_graph_min_graph_size"
+# Every command type this XLA records (the per-compile option takes an explicit list, not the
+# XLA_FLAGS "+TYPE" syntax); XLA's default leaves the control-flow ones out.
+ALL_COMMAND_TYPES = ("FUSION", "CUBLAS", "CUBLASLT", "CUSTOM_CALL", "CUDNN", "CONDITIONAL", "WHILE",
+                     "DYNAMIC_SLICE_FUSION")
+COMMAND_BUFFER_CHOICES = ("defaults", "off", "all")
+
+
+def command_buffer_options(choice: str) -> dict[str, str]:
+  """``compiler_options`` for a GPU program's command buffers.
+
+  "defaults": XLA's (``{}``); "off": no command buffers, every kernel launched on its own;
+  "all": every command type of ``ALL_COMMAND_TYPES`` recorded, into graphs of any size (XLA's
+  default records a region only from 5 kernels on). The options are GPU debug options: XLA:CPU
+  accepts and ignores them.
+  """
+  if choice not in COMMAND_BUFFER_CHOICES:
+    raise ValueError(f"command buffers: expected one of {COMMAND_BUFFER_CHOICES}, got "
+                     f"{choice!r}")
+  if choice == "defaults":
+    return {}
+  if choice == "off":
+    return {COMMAND_BUFFER_OPTION: ""}
+  return {COMMAND_BUFFER_OPTION: ",".join(ALL_COMMAND_TYPES), MIN_GRAPH_SIZE_OPTION: "1"}
 
 
 def train_step_compiler_options(backend: str | None = None) -> dict[str, str]:

@@ -29,6 +29,7 @@ import ml_collections
 import numpy as np
 
 from robotics_transformer import models, specs
+from robotics_transformer.film_efficientnet import batch_norm_folding
 from robotics_transformer.specs import Actions, Observation, PolicyFn
 from robotics_transformer.transformer_network import NetworkState, TransformerNetwork
 
@@ -74,6 +75,25 @@ def check_variables(network: TransformerNetwork, config: ml_collections.ConfigDi
         f"(e.g. {unexpected[:3]}), {len(shapes)} with other shapes (e.g. {shapes[:3]})")
 
 
+def fold_network(network: TransformerNetwork, variables: Mapping[str, Any],
+                 config: ml_collections.ConfigDict) -> tuple[TransformerNetwork, dict]:
+  """(``network`` with ``fold_batch_norm=True``, its folded variables) from the unfolded pair.
+
+  Raises a ValueError for a network without a FiLM-EfficientNet (nothing to fold).
+  """
+  architecture = config.model.get("architecture", "rt1")
+  if getattr(network, "fold_batch_norm", None) is not False:
+    raise ValueError(f"fold_batch_norm: the {architecture!r} network has no foldable "
+                     "FiLM-EfficientNet BatchNorms")
+  folded, count = batch_norm_folding.fold_batch_norm(variables)
+  if count == 0:
+    raise ValueError(f"fold_batch_norm: the {architecture!r} network's variables hold no "
+                     "convolution + BatchNorm pair of a FiLM-EfficientNet")
+  network = network.clone(fold_batch_norm=True)
+  check_variables(network, config, folded)
+  return network, folded
+
+
 class SequencePolicy:
   """Batched, cached RT-1 inference (original: ``SequencePolicy``).
 
@@ -81,6 +101,11 @@ class SequencePolicy:
     config: the full config (``name``, ``model`` with ``image_height``/``image_width``).
     variables: ``{"params": ..., "batch_stats": ...}`` of the config's network.
     dtype: computation dtype override, ``"float32"`` or ``"bfloat16"`` (None: the config's).
+    fold_batch_norm: fold the EfficientNet's BatchNorms into its convolutions
+      (``film_efficientnet.batch_norm_folding``): the same logits up to float rounding, one
+      normalisation pass fewer per convolution. ``variables`` stay the config's (unfolded);
+      ``self.variables`` are the folded ones. Networks without a FiLM-EfficientNet (BC-Z-like,
+      Gato-like) have nothing to fold and are refused.
 
   Attributes:
     config, variables, network, image_shape ((H, W, 3) the policy expects),
@@ -93,7 +118,7 @@ class SequencePolicy:
   """
 
   def __init__(self, config: ml_collections.ConfigDict | Mapping[str, Any], variables: Mapping[str, Any],
-               dtype: str | None = None):
+               dtype: str | None = None, fold_batch_norm: bool = False):
     if "model" not in config:
       raise ValueError(f"config has no 'model' field (keys: {list(config)})")
     if "params" not in variables:
@@ -107,6 +132,8 @@ class SequencePolicy:
     self.network: TransformerNetwork = models.build_network(config.model)
     variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
     check_variables(self.network, config, variables)
+    if fold_batch_norm:
+      self.network, variables = fold_network(self.network, variables, config)
     self.variables = jax.device_put(variables)
     self.image_shape = (int(config.model.image_height), int(config.model.image_width), 3)
     self.observation_spec = specs.rt1_observation_spec(*self.image_shape[:2])
@@ -194,7 +221,7 @@ def random_observation(policy: SequencePolicy, batch: int = 1, seed: int = 0
 
 
 def load_policy(path_or_workdir: str | os.PathLike, step: int | str | None = None,
-                dtype: str | None = None) -> SequencePolicy:
+                dtype: str | None = None, fold_batch_norm: bool = False) -> SequencePolicy:
   """A :class:`SequencePolicy` from a converted-policy directory or a training workdir.
 
   Args:
@@ -204,6 +231,8 @@ def load_policy(path_or_workdir: str | os.PathLike, step: int | str | None = Non
     step: the workdir step to restore: a number, "latest" (None) or "best"; must be None for a
       converted-policy directory, which holds one step.
     dtype: computation dtype override (``"float32"`` / ``"bfloat16"``).
+    fold_batch_norm: fold the EfficientNet's BatchNorms into its convolutions
+      (:class:`SequencePolicy`).
   """
   from robotics_transformer.checkpoints import policy_format
   path = os.fspath(path_or_workdir)
@@ -225,7 +254,7 @@ def load_policy(path_or_workdir: str | os.PathLike, step: int | str | None = Non
           f"policy) and training checkpoints cannot be read here ({e})") from e
     config, variables = checkpointing.restore_policy_variables(path, step=step)
   try:
-    return SequencePolicy(config, variables, dtype=dtype)
+    return SequencePolicy(config, variables, dtype=dtype, fold_batch_norm=fold_batch_norm)
   except VariableMismatchError as e:
     where = path if step is None else f"{path} (step {step})"
     raise VariableMismatchError(f"load_policy: {where}: {e}") from None

@@ -63,3 +63,25 @@ def test_cpu_convolutions_leave_ynnpack_with_the_same_gradients():
   np.testing.assert_allclose(value, want[0], rtol=1e-5)
   np.testing.assert_allclose(dx, want[1], rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(dkernel, want[2], rtol=1e-4, atol=1e-4)
+
+
+def test_command_buffer_choices():
+  assert compile_options.command_buffer_options("defaults") == {}
+  # "off": an empty list of command types, so XLA records no CUDA graph.
+  assert compile_options.command_buffer_options("off") == {"xla_gpu_enable_command_buffer": ""}
+  every = compile_options.command_buffer_options("all")
+  assert set(every["xla_gpu_enable_command_buffer"].split(",")) >= {
+      "FUSION", "CUBLAS", "CUDNN", "CUSTOM_CALL", "WHILE", "CONDITIONAL"}
+  assert every["xla_gpu_graph_min_graph_size"] == "1"
+  with pytest.raises(ValueError, match="expected one of .*'graphs'"):
+    compile_options.command_buffer_options("graphs")
+
+
+@pytest.mark.parametrize("choice", compile_options.COMMAND_BUFFER_CHOICES)
+def test_this_xla_accepts_the_command_buffer_options(choice):
+  # Every name and enum value is one this XLA parses (a misspelt type is INVALID_ARGUMENT), and
+  # the options do not change what a program computes.
+  x = np.arange(6, dtype=np.float32)
+  compiled = jax.jit(lambda v: jnp.cumsum(v) * 2).lower(x).compile(
+      compiler_options=compile_options.command_buffer_options(choice))
+  np.testing.assert_array_equal(np.asarray(compiled(x)), np.cumsum(x) * 2)
