@@ -23,8 +23,8 @@ def test_one_row_per_lever_combination(rows):
       ("unfolded", "off", "cached"), ("unfolded", "off", "rewindow"),
       ("folded", "off", "cached"), ("folded", "off", "rewindow")]
   assert all(r["steps"] == 2 and r["p50_ms"] > 0 and "error" not in r for r in rows)
-  # Re-encoding the window gives the cached policy's tokens, and folding the BatchNorms does not change the greedy
-  # tokens of the check episode (random weights, no near-ties at this size).
+  # Re-encoding the window gives the cached policy's tokens, and folding the BatchNorms does not
+  # change the greedy tokens of the check episode (random weights, no near-ties at this size).
   assert all(r["modes_agree"] for r in rows)
   assert all(r["tokens_as_unfolded"] == 1.0 for r in rows)
 
