@@ -123,6 +123,8 @@ def test_folded_policy_gives_the_same_logits(tiny_variables):
 def test_networks_without_an_efficientnet_are_refused(row, message):
   config = ablations.get_config(row, "tiny")
   network = models.build_network(config.model)
-  variables = models.init_variables(network, config.model, jax.random.PRNGKey(0))
+  # Shapes suffice: the refusal comes before any value is read (no initialisation to wait for).
+  variables = jax.eval_shape(lambda key: models.init_variables(network, config.model, key),
+                             jax.random.PRNGKey(0))
   with pytest.raises(ValueError, match=message):
     SequencePolicy(config, variables, fold_batch_norm=True)
