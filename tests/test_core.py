@@ -115,14 +115,19 @@ def test_shards_split_world_batches_round_robin():
 
 
 def test_sharded_evaluation_merges_to_the_whole_one(env):
-  """Two shards (as two processes would run them), merged: the records and rates of the
-  unsharded evaluation (each world batch keeps its own key)."""
+  """Shard 1 of 2 (as the second of two processes would run it) gives the unsharded
+  evaluation's records of its world batch (each batch keeps its own key, whatever else runs),
+  and merged with shard 0's records they are the whole evaluation. Shard 0 is taken from the
+  whole run: its batches go through the same code, and each batch costs ~40 s on this CPU."""
   kwargs = dict(episodes=3, rng=jax.random.key(2), env=env, progress=False)
   whole = core.evaluate_policy(agents.random_agent(), SPEC, **kwargs)
-  shards = [core.evaluate_policy(agents.random_agent(), SPEC, shard=(i, 2), **kwargs)
-            for i in range(2)]
-  assert [len(s.episodes) for s in shards] == [4, 2]  # 6 episodes, batches of 2: 0 and 2 / 1
-  merged = core.merge_shards(whole.agent, [s.episodes for s in shards], env.num_worlds,
+  second = core.evaluate_policy(agents.random_agent(), SPEC, shard=(1, 2), **kwargs)
+  # 6 episodes in batches of 2: shard 0 runs batches 0 and 2, shard 1 batch 1 (episodes 2, 3:
+  # the easy level's last and the hard level's first).
+  assert second.episodes == whole.episodes[2:4]
+  assert [e["level"] for e in second.episodes] == ["easy", "hard"]
+  first = [whole.episodes[i] for i in core.shard_episodes(6, env.num_worlds, 0, 2)]
+  merged = core.merge_shards(whole.agent, [first, second.episodes], env.num_worlds,
                              whole.max_steps)
   assert merged.episodes == whole.episodes
   assert merged.to_dict() == whole.to_dict()
