@@ -30,7 +30,7 @@ def test_evaluate_tiny_policy(env, tiny_config, tiny_variables):
                                  videos=True, progress=False)
   # Every episode runs to its own task's limit (pick 35, open drawer 40), none is cut.
   assert results.agent == "rt1" and results.max_steps == 40
-  assert len(results.episodes) == 6          # 3 per level; 2 worlds -> a padded batch each
+  assert len(results.episodes) == 6          # 3 per level, run as 3 batches of 2 worlds
   assert [e["level"] for e in results.episodes] == ["easy"] * 3 + ["hard"] * 3
   assert {e["skill"] for e in results.episodes[:3]} == {"pick", "open_drawer"}
   for e in results.episodes:
