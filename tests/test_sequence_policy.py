@@ -232,7 +232,9 @@ def test_actions_are_clipped_to_the_spec_the_network_decodes_into(tiny_config, v
       np.testing.assert_array_equal(wide.action_spec[key].maximum, spec.maximum)
   images, context = _episode(config.model, 4, 1, seed=5)
   obs = {"image": jnp.asarray(images[:, 0]), "natural_language_embedding": jnp.asarray(context[:, 0])}
-  raw, _, _ = wide.network.apply(wide.variables, obs, wide.initial_state(4), method="infer_step")
+  # Jitted: op by op, this apply of the tiny network takes about a minute on a 2-core CPU.
+  infer = jax.jit(lambda v, o, s: wide.network.apply(v, o, s, method="infer_step"))
+  raw, _, _ = infer(wide.variables, obs, wide.initial_state(4))
   assert np.max(np.abs(np.asarray(raw["world_vector"]))) > 1.0  # the case being tested
   actions, _ = wide.step(wide.initial_state(4), obs)
   np.testing.assert_allclose(np.asarray(actions["world_vector"]),
