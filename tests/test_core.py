@@ -126,7 +126,8 @@ def test_sharded_evaluation_merges_to_the_whole_one(env):
   # the easy level's last and the hard level's first).
   assert second.episodes == whole.episodes[2:4]
   assert [e["level"] for e in second.episodes] == ["easy", "hard"]
-  first = [whole.episodes[i] for i in core.shard_episodes(6, env.num_worlds, 0, 2)]
+  first = [whole.episodes[i]
+           for i in core.shard_episodes(len(whole.episodes), env.num_worlds, 0, 2)]
   merged = core.merge_shards(whole.agent, [first, second.episodes], env.num_worlds,
                              whole.max_steps)
   assert merged.episodes == whole.episodes
