@@ -1,5 +1,5 @@
-"""EpisodeRunner's scan length and argument checks (its batched rollouts run end to end in
-test_core.py)."""
+"""EpisodeRunner's scan length, argument checks and batching of episodes over worlds (its
+batched rollouts run end to end in test_core.py)."""
 
 import types
 
@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from robotics_transformer.evaluation import agents
+from robotics_transformer.evaluation import runner as runner_lib
 from robotics_transformer.evaluation.runner import (EpisodeRunner, episode_reset_keys,
                                                     episode_steps)
 from robotics_transformer.sim.tasks import STEP_LIMITS, Skill, Task
@@ -55,3 +56,38 @@ def test_videos_need_recorded_images():
   runner = EpisodeRunner(env, agents.random_agent(), num_steps=3, record_images=False)
   with pytest.raises(ValueError, match="record_images"):
     runner.run([0, 0], jax.random.key(0), video_episodes=[1])
+
+
+def test_a_short_last_batch_is_padded_with_its_first_task_and_the_padding_dropped(monkeypatch):
+  # 5 episodes on 2 worlds: batches [a, b], [c, d], [e] -> the env sees [e, e] last and the
+  # runner returns 5 outcomes. A fake env and rollout stand in for MuJoCo: each world's
+  # "outcome" is its task id and its reset key, so the order and the padding show.
+  seen = []
+
+  class Env:
+    num_worlds = 2
+
+    def reset(self, keys, task_ids):
+      return types.SimpleNamespace(task_id=task_ids, key=jax.random.key_data(keys)[:, 0])
+
+  def rollout(env, act, agent_state, initial, rng, num_steps, record_images):
+    trajectory = {"active": jnp.ones((num_steps, env.num_worlds), bool)}
+    return initial, agent_state, trajectory
+
+  def outcomes(env, initial, final):
+    jax.debug.callback(lambda ids: seen.append(np.asarray(ids).tolist()), final.task_id)
+    return {"success": final.task_id % 2 == 1, "task": final.task_id, "key": final.key}
+
+  monkeypatch.setattr(runner_lib.rollout_lib, "rollout", rollout)
+  monkeypatch.setattr(runner_lib, "episode_outcomes", outcomes)
+  runner = EpisodeRunner(Env(), agents.random_agent(), num_steps=4)
+  task_ids = [3, 1, 4, 2, 7]
+  rng = jax.random.key(5)
+  out, videos = runner.run(task_ids, rng)
+  assert seen == [[3, 1], [4, 2], [7, 7]]
+  assert out["task"].tolist() == task_ids
+  assert out["success"].tolist() == [True, True, False, False, True]
+  assert out["length"].tolist() == [4] * 5
+  # Episode i keeps the reset key episode_reset_keys lists for it, the padded world's dropped.
+  np.testing.assert_array_equal(out["key"], episode_reset_keys(rng, 5, 2)[:, 0])
+  assert out["task_id"].tolist() == task_ids and videos == {}
