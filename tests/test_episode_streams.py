@@ -62,18 +62,25 @@ def test_sim_eval_runs_the_selection_stream(monkeypatch):
     return "env"
 
   def fake_evaluate(policy, suite, episodes, key, **kw):
-    calls.append(dict(kw, key=key, episodes=episodes, suite=suite))
+    calls.append(dict(kw, key=key, episodes=episodes, suite=suite, agent=policy))
     return types.SimpleNamespace(suites={}, videos={})
 
   monkeypatch.setattr(core, "make_env", fake_make_env)
   monkeypatch.setattr(core, "evaluate_policy", fake_evaluate)
   from robotics_transformer.sequence_agent import sequence_policy
-  monkeypatch.setattr(sequence_policy, "SequencePolicy", lambda config, variables: "policy")
+  monkeypatch.setattr(sequence_policy, "SequencePolicy",
+                      lambda config, variables: types.SimpleNamespace(variables=variables))
   evaluate = sim_eval.make_sim_evaluator(_training_config("seen"), "/tmp/unused")
-  evaluate({}, 0)
+  evaluate({"step": 0}, 0)
+  evaluate({"step": 5}, 5)
   assert calls[0]["purpose"] == "selection" and calls[0]["max_steps"] is None
   planned = core.plan_episodes("seen", 6, jax.random.key(0), "selection")
   assert made["tasks"] == [t for _, _, t in planned]
+  # Each evaluation passes its own variables through the same agent functions, which is what
+  # lets evaluate_policy reuse the compiled rollout (runner.episode_runner).
+  first, second = calls[0]["agent"], calls[1]["agent"]
+  assert first.params == {"step": 0} and second.params == {"step": 5}
+  assert first.act is second.act and first.init is second.init
 
 
 def test_sim_eval_refuses_unseen_instructions_not_held_out(monkeypatch):

@@ -1,6 +1,7 @@
 """EpisodeRunner's scan length, argument checks and batching of episodes over worlds (its
 batched rollouts run end to end in test_core.py)."""
 
+import dataclasses
 import types
 
 import jax
@@ -51,8 +52,13 @@ def test_episode_reset_keys_are_the_keys_the_batches_reset_with():
   assert len({tuple(k) for k in keys.tolist()}) == 5
 
 
+class _Worlds:
+  """An env with only ``num_worlds`` (hashable by identity, as ClassroomEnv is)."""
+  num_worlds = 2
+
+
 def test_videos_need_recorded_images():
-  env = types.SimpleNamespace(num_worlds=2)
+  env = _Worlds()
   runner = EpisodeRunner(env, agents.random_agent(), num_steps=3, record_images=False)
   with pytest.raises(ValueError, match="record_images"):
     runner.run([0, 0], jax.random.key(0), video_episodes=[1])
@@ -91,3 +97,40 @@ def test_a_short_last_batch_is_padded_with_its_first_task_and_the_padding_droppe
   # Episode i keeps the reset key episode_reset_keys lists for it, the padded world's dropped.
   np.testing.assert_array_equal(out["key"], episode_reset_keys(rng, 5, 2)[:, 0])
   assert out["task_id"].tolist() == task_ids and videos == {}
+
+
+def test_a_later_checkpoint_of_the_same_agent_reuses_the_compiled_rollout(monkeypatch):
+  # The fake rollout's Python body runs only while JAX traces, so `traces` counts compiles;
+  # its "outcome" is the agent's action, which shows which parameters each run used.
+  traces = []
+
+  class Env(_Worlds):
+    def reset(self, keys, task_ids):
+      return types.SimpleNamespace(task_id=task_ids)
+
+  def rollout(env, act, agent_state, initial, rng, num_steps, record_images):
+    traces.append(num_steps)
+    action, agent_state = act(agent_state, initial, rng)
+    final = types.SimpleNamespace(task_id=initial.task_id, x=action["x"])
+    return final, agent_state, {"active": jnp.ones((num_steps, env.num_worlds), bool)}
+
+  monkeypatch.setattr(runner_lib.rollout_lib, "rollout", rollout)
+  monkeypatch.setattr(runner_lib, "episode_outcomes",
+                      lambda env, initial, final: {"x": final.x})
+  agent = agents.Agent("scaled", {"w": jnp.float32(1.0)}, lambda params, env_state, rng: (),
+                       lambda params, state, env_state, rng: (
+                           {"x": params["w"] * jnp.ones(env_state.task_id.shape)}, state))
+  env = Env()
+  first, _ = EpisodeRunner(env, agent, num_steps=4).run([0, 1], jax.random.key(0))
+  later = dataclasses.replace(agent, params={"w": jnp.float32(3.0)})
+  second, _ = EpisodeRunner(env, later, num_steps=4).run([0, 1], jax.random.key(0))
+  assert first["x"].tolist() == [1.0, 1.0] and second["x"].tolist() == [3.0, 3.0]
+  assert traces == [4]                                 # one compile for both checkpoints
+  # Anything else in the key compiles anew: the step count, the env, the agent's functions.
+  EpisodeRunner(env, later, num_steps=5).run([0], jax.random.key(0))
+  env_2 = Env()
+  EpisodeRunner(env_2, later, num_steps=5).run([0], jax.random.key(0))
+  other = agents.Agent("other", later.params, agent.init, lambda params, state, env_state, rng: (
+      {"x": -params["w"] * jnp.ones(env_state.task_id.shape)}, state))
+  out, _ = EpisodeRunner(env_2, other, num_steps=5).run([0], jax.random.key(0))
+  assert traces == [4, 5, 5, 5] and out["x"].tolist() == [-3.0]

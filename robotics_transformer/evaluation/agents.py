@@ -91,8 +91,16 @@ def random_action(rng: jax.Array, num_worlds: int) -> dict[str, jax.Array]:
   return action
 
 
+def _random_init(params, env_state, rng):
+  return ()
+
+
+def _random_act(params, state, env_state, rng):
+  return random_action(rng, _num_worlds(env_state)), state
+
+
 def random_agent(name: str = "random policy") -> Agent:
-  """:func:`random_action` every step (the lower reference row)."""
-  return Agent(name, None, lambda params, env_state, rng: (),
-               lambda params, state, env_state, rng: (
-                   random_action(rng, _num_worlds(env_state)), state))
+  """:func:`random_action` every step (the lower reference row). Every random agent has the
+  same functions, so evaluations of them share one compiled rollout
+  (``runner.episode_runner``)."""
+  return Agent(name, None, _random_init, _random_act)

@@ -191,7 +191,10 @@ def evaluate_policy(policy: SequencePolicy | agents_lib.Agent
     max_steps: None (each episode runs to its task's step limit), or a bound that must be at
       least the longest step limit of the planned tasks: a smaller one raises ValueError
       (:func:`~runner.episode_steps`), it never cuts episodes short.
-    env: a prebuilt env whose task list holds every suite task (reused across calls).
+    env: a prebuilt env whose task list holds every suite task (reused across calls; a call
+      with the same env, agent functions, step count and ``videos`` as the last one reuses
+      its compiled rollout, e.g. an agent from ``dataclasses.replace(agent, params=new)``:
+      :class:`~runner.EpisodeRunner`).
     encoder, embedding_cache: instruction embeddings (ignored when ``env`` is given).
     videos: also return the frames of each (suite, skill)'s first episode.
     progress: tqdm bar over batches.

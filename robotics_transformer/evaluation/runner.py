@@ -1,13 +1,14 @@
 """Batched evaluation episodes: reset N worlds, run an agent inside one jitted
 ``jax.lax.scan`` (``sim.rollout.rollout``), judge every world (:mod:`.outcomes`).
 
-:class:`EpisodeRunner` compiles once per (env, agent, step count) and then runs any number
-of episodes in batches of the env's ``num_worlds`` (the last batch is padded with repeats of
-its first task and the padding dropped).
+:class:`EpisodeRunner` compiles once per (env, agent functions, step count) and then runs
+any number of episodes in batches of the env's ``num_worlds`` (the last batch is padded with
+repeats of its first task and the padding dropped).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Container, Iterable, Sequence
 from typing import Any
 
@@ -61,8 +62,38 @@ def episode_reset_keys(rng: jax.Array, num_episodes: int, num_worlds: int) -> np
   return np.concatenate(rows) if rows else np.zeros((0, 2), np.uint32)
 
 
+def _run_batch(env: ClassroomEnv, init, act, num_steps: int, record_images: bool,
+               params: Any, rng: jax.Array, task_ids: jax.Array):
+  reset_keys, k_init, k_roll = batch_keys(rng, env.num_worlds)
+  initial = env.reset(reset_keys, task_ids)
+  agent_state = init(params, initial, k_init)
+
+  def act_with_params(state, env_state, key):
+    return act(params, state, env_state, key)
+
+  final, _, trajectory = rollout_lib.rollout(env, act_with_params, agent_state, initial, k_roll,
+                                             num_steps, record_images)
+  outcome = episode_outcomes(env, initial, final)
+  outcome["length"] = rollout_lib.episode_lengths(trajectory)
+  frames = {"image": trajectory["image"], "active": trajectory["active"],
+            "final_image": final.image} if record_images else None
+  return outcome, frames
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_batch(env: ClassroomEnv, init, act, num_steps: int, record_images: bool):
+  # The parameters are an argument of the program, so a runner for a later checkpoint of the
+  # same agent (same env and functions) reuses the last runner's compiled program instead of
+  # compiling the whole rollout again. One is kept (it holds its env).
+  return jax.jit(functools.partial(_run_batch, env, init, act, num_steps, record_images))
+
+
 class EpisodeRunner:
   """Runs ``agent`` on ``env`` for ``num_steps`` control steps per episode.
+
+  A runner built with the same env (object), agent functions (``agent.init``, ``agent.act``:
+  e.g. ``dataclasses.replace(agent, params=new)``), ``num_steps`` and ``record_images`` as
+  the last one built shares its compiled program: only the parameters differ.
 
   Args:
     env: the simulator (its ``num_worlds`` is the batch).
@@ -74,25 +105,9 @@ class EpisodeRunner:
   def __init__(self, env: ClassroomEnv, agent: Agent, num_steps: int,
                record_images: bool = False):
     self.env, self.agent, self.num_steps = env, agent, int(num_steps)
-    self.record_images = record_images
-    self._batch = jax.jit(self._run_batch)
-
-  def _run_batch(self, params: Any, rng: jax.Array, task_ids: jax.Array):
-    env, agent = self.env, self.agent
-    reset_keys, k_init, k_roll = batch_keys(rng, env.num_worlds)
-    initial = env.reset(reset_keys, task_ids)
-    agent_state = agent.init(params, initial, k_init)
-
-    def act(state, env_state, key):
-      return agent.act(params, state, env_state, key)
-
-    final, _, trajectory = rollout_lib.rollout(env, act, agent_state, initial, k_roll,
-                                               self.num_steps, self.record_images)
-    outcome = episode_outcomes(env, initial, final)
-    outcome["length"] = rollout_lib.episode_lengths(trajectory)
-    frames = {"image": trajectory["image"], "active": trajectory["active"],
-              "final_image": final.image} if self.record_images else None
-    return outcome, frames
+    self.record_images = bool(record_images)
+    self._batch = _compiled_batch(env, agent.init, agent.act, self.num_steps,
+                                  self.record_images)
 
   def run(self, task_ids: Sequence[int], rng: jax.Array, video_episodes: Iterable[int] = (),
           progress: str | None = None, batches: Container[int] | None = None

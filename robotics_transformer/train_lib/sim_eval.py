@@ -92,7 +92,7 @@ def make_sim_evaluator(config: ml_collections.ConfigDict, out_dir: str) -> SimEv
   # Imported here: the simulator (MuJoCo Warp) is only needed when evaluating.
   import jax  # pylint: disable=g-import-not-at-top
   from robotics_transformer import multihost  # pylint: disable=g-import-not-at-top
-  from robotics_transformer.evaluation import core, report  # pylint: disable=g-import-not-at-top
+  from robotics_transformer.evaluation import agents, core, report  # pylint: disable=g-import-not-at-top
   from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy  # pylint: disable=g-import-not-at-top
 
   sim = config.sim_eval
@@ -107,10 +107,17 @@ def make_sim_evaluator(config: ml_collections.ConfigDict, out_dir: str) -> SimEv
   env = core.make_env([task for _, _, task in plan], sim.num_worlds, image_size,
                       sim.encoder, os.path.expanduser(sim.embedding_cache) or None)
 
+  made: list[agents.Agent] = []  # the first evaluation's agent
+
   def evaluate(variables: Mapping[str, Any], step: int) -> SimEvalResult:
     policy = SequencePolicy(config, variables)
+    # Every evaluation drives the first one's agent functions with its own variables, so
+    # evaluate_policy reuses the compiled rollout instead of compiling it at every step.
+    if not made:
+      made.append(agents.policy_agent(policy, image_size))
+    agent = dataclasses.replace(made[0], params=policy.variables)
     shard = (jax.process_index(), jax.process_count())
-    results = core.evaluate_policy(policy, sim.suite, sim.episodes, key, env=env,
+    results = core.evaluate_policy(agent, sim.suite, sim.episodes, key, env=env,
                                    max_steps=sim.max_steps or None, videos=sim.video,
                                    progress=False, purpose=SELECTION, shard=shard)
     if shard[1] > 1:  # each process ran its share of the world batches: join them
