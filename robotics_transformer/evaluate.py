@@ -13,6 +13,7 @@ policy as reference rows (``--agents=expert,random`` needs no checkpoint).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import sys
@@ -32,8 +33,9 @@ def define_flags(fv: flags.FlagValues) -> None:
   """The evaluate flags (``--help`` lists them with their defaults)."""
   flags.DEFINE_string("checkpoint", None, "Converted-policy directory or training workdir "
                       "(needed for the 'policy' agent).", flag_values=fv)
-  flags.DEFINE_string("step", None, "Workdir step: a number, 'latest' or 'best' (unset: "
-                      "latest).", flag_values=fv)
+  flags.DEFINE_list("step", None, "Workdir step(s), comma-separated: numbers, 'latest', "
+                    "'best' or 'all' (every saved step); each is evaluated on the same "
+                    "episodes, one row per step (unset: latest).", flag_values=fv)
   flags.DEFINE_string("suite", "seen", f"A suite ({', '.join(SUITES)}), a skill (e.g. "
                       "close_drawer: its seen tasks) or instructions separated by ';'.",
                       flag_values=fv)
@@ -66,8 +68,7 @@ def define_flags(fv: flags.FlagValues) -> None:
       ["agents", "checkpoint"], lambda d: "policy" not in d["agents"] or bool(d["checkpoint"]),
       "--checkpoint is required for the 'policy' agent (or pass --agents=expert,random)",
       flag_values=fv)
-  flags.register_validator("step", lambda v: v in (None, "latest", "best") or v.isdigit(),
-                           "--step must be a number, 'latest' or 'best'", flag_values=fv)
+  flags.register_validator("step", _known_steps, flag_values=fv)
   flags.register_multi_flags_validator(["videos", "video_format"], _video_format_works,
                                        "--video_format: see the message above",
                                        flag_values=fv)
@@ -82,6 +83,16 @@ def _known_suite(name: str) -> bool:
   except ValueError as e:
     raise flags.ValidationError(f"--suite={name!r}: not a suite ({', '.join(SUITES)}), a "
                                 f"skill or instructions: {e}") from None
+  return True
+
+
+def _known_steps(steps: list[str] | None) -> bool:
+  for step in steps or ():
+    if step not in ("latest", "best", "all") and not step.isdigit():
+      raise flags.ValidationError(f"--step: expected numbers, 'latest', 'best' or 'all', got "
+                                  f"{step!r}")
+  if steps is not None and len(set(steps)) != len(steps):
+    raise flags.ValidationError(f"--step names a step twice: {','.join(steps)}")
   return True
 
 
@@ -102,8 +113,8 @@ def parse_args(argv: Sequence[str] | None = None) -> types.SimpleNamespace:
   fv = cli.parse_flags(define_flags, argv, __doc__)
   args = types.SimpleNamespace(**{name: fv[name].value for name in fv})
   args.agents = [a.strip() for a in args.agents if a.strip()]
-  if args.step is not None and args.step not in ("latest", "best"):
-    args.step = int(args.step)
+  # A list of steps: None (latest), "latest", "best", "all" or ints.
+  args.step = [int(v) if v.isdigit() else v for v in args.step] if args.step else [None]
   return args
 
 
@@ -128,9 +139,13 @@ def main(argv: Sequence[str] | None = None) -> int:
   from robotics_transformer.evaluation import core, long_horizon, report
   from robotics_transformer.sequence_agent.sequence_policy import load_policy
 
-  policy = None
+  policy, steps = None, args.step
   if "policy" in args.agents:
-    policy = load_policy(args.checkpoint, step=args.step, dtype=args.dtype)
+    if len(steps) > 1 or "all" in steps:  # every named step must exist before any compute
+      from robotics_transformer.sequence_agent import checkpointing
+      steps = checkpointing.resolve_steps(args.checkpoint, steps)
+      logging.info("steps to evaluate: %s", steps)
+    policy = load_policy(args.checkpoint, step=steps[0], dtype=args.dtype)
     logging.info("loaded %s policy (%s, images %s)", policy.config.name, args.checkpoint,
                  policy.image_shape)
   size = args.image_size or (policy.image_shape[:2] if policy else (256, 320))
@@ -150,14 +165,30 @@ def main(argv: Sequence[str] | None = None) -> int:
   logging.info("env: %d tasks, %d worlds, %dx%d renders (%.0f s)", len(env.tasks),
                args.num_worlds, size[0], size[1], time.time() - start)
 
+  def policy_agents():
+    # The steps of one workdir share its config.json (checkpointing refuses a step whose
+    # config differs in behaviour), so every step drives the first one's agent functions with
+    # its own variables and the evaluation compiles once (runner.EpisodeRunner).
+    first = agents_lib.policy_agent(policy, size, name=f"RT-1 ({policy.config.name})")
+    if len(steps) == 1:
+      yield first
+      return
+    for i, step in enumerate(steps):
+      variables = (policy if i == 0 else
+                   load_policy(args.checkpoint, step=step, dtype=args.dtype)).variables
+      yield dataclasses.replace(first, name=f"{first.name} step {step}", params=variables)
+
+  def agents_to_run():
+    for name in args.agents:
+      if name == "policy":
+        yield from policy_agents()
+      elif name == "expert":
+        yield agents_lib.expert_agent(env)
+      else:
+        yield agents_lib.random_agent()
+
   results, chain_reports = [], []
-  for name in args.agents:
-    if name == "policy":
-      agent = agents_lib.policy_agent(policy, size, name=f"RT-1 ({policy.config.name})")
-    elif name == "expert":
-      agent = agents_lib.expert_agent(env)
-    else:
-      agent = agents_lib.random_agent()
+  for agent in agents_to_run():
     start = time.time()
     results.append(core.evaluate_policy(agent, args.suite, args.episodes, key, env=env,
                                         max_steps=args.max_steps, videos=args.videos,

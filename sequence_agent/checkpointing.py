@@ -35,7 +35,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
@@ -342,6 +342,30 @@ def _check_behaviour(workdir: str, config: ml_collections.ConfigDict,
     raise ValueError(f"{os.path.join(workdir, CONFIG_FILE)} differs from the config saved in "
                      f"checkpoint {step} in fields the policy's actions depend on:\n  "
                      + "\n  ".join(diffs))
+
+
+def resolve_steps(workdir: str, steps: Sequence[int | str]) -> list[int]:
+  """The saved step numbers ``steps`` name in ``workdir``, in the order named, each once.
+
+  Each entry is a step number, ``"latest"`` (the newest saved step: unlike
+  :func:`restore_policy_variables` it does not skip an unreadable one, which then fails when
+  restored), ``"best"`` (highest ``sim_success``) or ``"all"`` (every saved step, oldest
+  first). Raises FileNotFoundError, naming the saved steps, for an entry that names none.
+  """
+  if not os.path.isdir(os.path.join(os.path.abspath(workdir), CHECKPOINT_DIR)):
+    raise FileNotFoundError(f"{workdir} is not a training workdir (no {CHECKPOINT_DIR}/ folder)")
+  manager = _manager(workdir, read_only=True)
+  try:
+    resolved: list[int] = []
+    for step in steps:
+      found = sorted(manager.all_steps()) if step == "all" else _candidate_steps(manager, step)[:1]
+      if not found:
+        raise FileNotFoundError(f"{manager.directory}: no finished checkpoint (asked for "
+                                f"step {step!r})")
+      resolved += [s for s in found if s not in resolved]
+    return resolved
+  finally:
+    manager.close()
 
 
 def restore_policy_variables(workdir: str, step: int | str | None = None

@@ -80,6 +80,21 @@ def test_keep_latest_plus_best(tmp_path):
     checkpointing.restore_policy_variables(workdir, step=5)
 
 
+def test_resolve_steps_names_saved_steps_in_the_order_asked(tmp_path):
+  workdir = str(tmp_path)
+  metrics = {2: {"sim_success": 0.9}, 4: {"sim_success": 0.1}, 8: {"sim_success": 0.5}}
+  save_steps(workdir, make_config(), [2, 4, 6, 8], metrics, max_to_keep=2, keep_best=1)
+  # Kept: 6 and 8 (the latest two) and 2 (the best); 4 was deleted.
+  assert checkpointing.resolve_steps(workdir, ["all"]) == [2, 6, 8]
+  assert checkpointing.resolve_steps(workdir, ["latest", "best"]) == [8, 2]
+  assert checkpointing.resolve_steps(workdir, [6, "latest", "all"]) == [6, 8, 2]
+  assert checkpointing.resolve_steps(workdir, [None]) == [8]
+  with pytest.raises(FileNotFoundError, match=r"no step 4 \(steps: \[2, 6, 8\]\)"):
+    checkpointing.resolve_steps(workdir, [2, 4])
+  with pytest.raises(FileNotFoundError, match="not a training workdir"):
+    checkpointing.resolve_steps(str(tmp_path / "policy"), ["all"])
+
+
 def _damage(workdir, step):
   """Removes the array data of a finished step (what a broken disk or a bad copy leaves)."""
   for item in ("policy", "train"):
