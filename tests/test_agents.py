@@ -49,3 +49,33 @@ def test_random_agent_and_policy_fn_agent():
   np.testing.assert_array_equal(np.asarray(state), [1, 1, 1])
   np.testing.assert_array_equal(np.asarray(action["seen"]), [1, 1, 1])
   assert agent.name == "counter"
+
+
+def test_policy_agent_acts_with_the_params_it_is_given(tiny_config, tiny_network,
+                                                       tiny_variables):
+  # An agent of policy A given policy B's variables acts as B does (B.step, its own jitted
+  # apply): what lets evaluations of later checkpoints share A's compiled rollout.
+  from robotics_transformer import models
+  from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
+  policy_a = SequencePolicy(tiny_config, tiny_variables)
+  policy_b = SequencePolicy(tiny_config, models.init_variables(
+      tiny_network, tiny_config.model, jax.random.PRNGKey(7)))
+  h, w, _ = policy_a.image_shape
+  observation = {
+      "image": jax.random.randint(jax.random.key(0), (2, h, w, 3), 0, 256).astype(jnp.uint8),
+      "natural_language_embedding": jax.random.normal(jax.random.key(1), (2, 512))}
+  agent = agents.policy_agent(policy_a, (h, w))
+
+  @jax.jit
+  def act(params, observation):
+    env_state = _FakeEnvState(2)
+    env_state.observation = observation
+    state = agent.init(params, env_state, jax.random.key(2))
+    return agent.act(params, state, env_state, jax.random.key(3))[0]
+
+  as_b = act(policy_b.variables, observation)
+  as_a = act(policy_a.variables, observation)
+  expected, _ = policy_b.step(policy_b.initial_state(2), observation)
+  for key in expected:
+    np.testing.assert_allclose(np.asarray(as_b[key]), np.asarray(expected[key]), atol=1e-5)
+  assert any(not np.allclose(np.asarray(as_a[k]), np.asarray(as_b[k])) for k in as_b)
