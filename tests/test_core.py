@@ -1,7 +1,12 @@
 """evaluate_policy end to end with the tiny RT-1 (rendered smaller than the policy's images,
-so they are resized), task balancing, suite resolution and the aggregation of records."""
+so they are resized), task balancing, suite resolution, the aggregation of records and
+sharding (on a fake env whose outcomes show each episode's reset key; the same in the real
+simulator is marked slow)."""
+
+import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -10,7 +15,8 @@ from robotics_transformer.evaluation import agents, core, episode_video
 from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
 from robotics_transformer.sim import suites as suites_lib
 from robotics_transformer.sim.env import ClassroomEnv, EnvConfig
-from robotics_transformer.sim.tasks import Skill, Task, unique_instructions
+from robotics_transformer.evaluation.runner import episode_reset_keys
+from robotics_transformer.sim.tasks import STEP_LIMITS, Skill, Task, unique_instructions
 
 SPEC = {"mini": {"easy": [Task(Skill.PICK, "coke can"), Task(Skill.OPEN_DRAWER, "top")],
                  "hard": [Task(Skill.PICK, "coke can", distractors=(4, 4))]}}
@@ -114,11 +120,64 @@ def test_shards_split_world_batches_round_robin():
     core.merge_shards("a", [[{}] * 3, [{}] * 3], 2, 10)
 
 
+class _KeyedEnv:
+  """A stand-in for ClassroomEnv (with a fake rollout and judge, see below): each world's
+  outcome is derived from its reset key, so a record shows which key its episode got."""
+  num_worlds = 2
+  config = types.SimpleNamespace(height=32, width=40)
+
+  def __init__(self, tasks):
+    self.tasks = list(tasks)
+    self.table = types.SimpleNamespace(
+        step_limit=jnp.asarray([STEP_LIMITS[t.skill] for t in self.tasks]))
+
+  def task_ids(self, tasks):
+    return np.asarray([self.tasks.index(t) for t in tasks], np.int32)
+
+  def reset(self, keys, task_ids):
+    return types.SimpleNamespace(task_id=task_ids, key=jax.random.key_data(keys)[:, 0])
+
+
+def _keyed_outcomes(env, initial, final):
+  key = final.key
+  return {"success": key % 2 == 0, "mode": jnp.where(key % 2 == 0, 0, 1 + key % 8),
+          "truncated": key % 5 == 0, "terminated": key % 3 == 0,
+          "task_displacement": (key % 1000).astype(jnp.float32) / 1000,
+          "other_displacement": jnp.zeros(key.shape)}
+
+
+def test_sharded_evaluation_records_are_the_whole_ones_and_keep_their_keys(monkeypatch):
+  """evaluate_policy(shard=...) on a fake env (in seconds): each shard's records are the
+  unsharded evaluation's records of its world batches, every episode judged with the reset key
+  episode_reset_keys lists for it, and merge_shards joins them into the whole evaluation."""
+  from robotics_transformer.evaluation import runner
+  monkeypatch.setattr(runner.rollout_lib, "rollout", lambda env, act, agent_state, initial,
+                      rng, num_steps, record_images: (initial, agent_state, {
+                          "active": jnp.ones((num_steps, env.num_worlds), bool)}))
+  monkeypatch.setattr(runner, "episode_outcomes", _keyed_outcomes)
+  env = _KeyedEnv([t for levels in SPEC.values() for ts in levels.values() for t in ts])
+  key = jax.random.key(2)
+  kwargs = dict(episodes=5, rng=key, env=env, progress=False)   # 10 episodes: 5 batches
+  whole = core.evaluate_policy(agents.random_agent(), SPEC, **kwargs)
+  keys = episode_reset_keys(core.episode_key(key, "report"), 10, 2)[:, 0]
+  assert [e["task_displacement"] for e in whole.episodes] == [
+      round((int(k) % 1000) / 1000, 4) for k in keys]
+  assert [e["success"] for e in whole.episodes] == [int(k) % 2 == 0 for k in keys]
+  shards = [core.evaluate_policy(agents.random_agent(), SPEC, shard=(i, 3), **kwargs)
+            for i in range(3)]
+  # Batches 0, 3 / 1, 4 / 2: episodes 0-1, 6-7 / 2-3, 8-9 / 4-5.
+  assert [len(s.episodes) for s in shards] == [4, 4, 2]
+  assert shards[1].episodes == whole.episodes[2:4] + whole.episodes[8:10]
+  merged = core.merge_shards(whole.agent, [s.episodes for s in shards], env.num_worlds,
+                             whole.max_steps)
+  assert merged.episodes == whole.episodes and merged.to_dict() == whole.to_dict()
+
+
+@pytest.mark.slow
 def test_sharded_evaluation_merges_to_the_whole_one(env):
-  """Shard 1 of 2 (as the second of two processes would run it) gives the unsharded
-  evaluation's records of its world batch (each batch keeps its own key, whatever else runs),
-  and merged with shard 0's records they are the whole evaluation. Shard 0 is taken from the
-  whole run: its batches go through the same code, and each batch costs ~40 s on this CPU."""
+  """The test above in the real simulator (slow: each batch costs ~40 s on a 2-core CPU):
+  shard 1 of 2 gives the unsharded evaluation's records of its world batch, and merged with
+  shard 0's records (taken from the whole run) they are the whole evaluation."""
   kwargs = dict(episodes=3, rng=jax.random.key(2), env=env, progress=False)
   whole = core.evaluate_policy(agents.random_agent(), SPEC, **kwargs)
   second = core.evaluate_policy(agents.random_agent(), SPEC, shard=(1, 2), **kwargs)
