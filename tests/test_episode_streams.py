@@ -77,7 +77,7 @@ def test_sim_eval_runs_the_selection_stream(monkeypatch):
   planned = core.plan_episodes("seen", 6, jax.random.key(0), "selection")
   assert made["tasks"] == [t for _, _, t in planned]
   # Each evaluation passes its own variables through the same agent functions, which is what
-  # lets evaluate_policy reuse the compiled rollout (runner.episode_runner).
+  # lets evaluate_policy reuse the compiled rollout (runner.EpisodeRunner).
   first, second = calls[0]["agent"], calls[1]["agent"]
   assert first.params == {"step": 0} and second.params == {"step": 5}
   assert first.act is second.act and first.init is second.init

@@ -102,5 +102,5 @@ def _random_act(params, state, env_state, rng):
 def random_agent(name: str = "random policy") -> Agent:
   """:func:`random_action` every step (the lower reference row). Every random agent has the
   same functions, so evaluations of them share one compiled rollout
-  (``runner.episode_runner``)."""
+  (:class:`~.runner.EpisodeRunner`)."""
   return Agent(name, None, _random_init, _random_act)
