@@ -170,13 +170,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # config differs in behaviour), so every step drives the first one's agent functions with
     # its own variables and the evaluation compiles once (runner.EpisodeRunner).
     first = agents_lib.policy_agent(policy, size, name=f"RT-1 ({policy.config.name})")
-    if len(steps) == 1:
-      yield first
-      return
     for i, step in enumerate(steps):
       variables = (policy if i == 0 else
                    load_policy(args.checkpoint, step=step, dtype=args.dtype)).variables
-      yield dataclasses.replace(first, name=f"{first.name} step {step}", params=variables)
+      name = first.name if len(steps) == 1 else f"{first.name} step {step}"
+      yield dataclasses.replace(first, name=name, params=variables)
 
   def agents_to_run():
     for name in args.agents:

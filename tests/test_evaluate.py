@@ -1,4 +1,5 @@
-"""The evaluate CLI's flags (the run itself is covered by test_core / test_report)."""
+"""The evaluate CLI's flags and the order of its work with several steps, on faked loading and
+evaluation (the run itself is covered by test_core / test_report)."""
 
 import sys
 import types
