@@ -75,6 +75,22 @@ def test_rerun_resumes_without_new_work(collected):
   assert sorted(os.listdir(result.dataset_dir)) == before
 
 
+def test_a_collection_of_the_same_scene_reuses_the_compiled_program(collected, monkeypatch):
+  # The batch program depends on the scene only (tasks, worlds, image size, embeddings): a
+  # rerun, a resumed run or another convention or label set builds no new env, so it runs the
+  # jitted program the first one compiled. The first rerun below may build one (another scene
+  # collected since), the second must not.
+  out, _ = collected
+  built = []
+  env_class = collect.ClassroomEnv
+  monkeypatch.setattr(collect, "ClassroomEnv",
+                      lambda *args, **kwargs: built.append(args) or env_class(*args, **kwargs))
+  collect.collect_demos(out, TASKS, 2, progress=False, **KWARGS)
+  built.clear()
+  collect.collect_demos(out, TASKS, 2, progress=False, **KWARGS)
+  assert built == []
+
+
 def test_rerun_with_other_arguments_is_refused(collected):
   out, _ = collected
   with pytest.raises(ValueError, match="different tasks, seed"):

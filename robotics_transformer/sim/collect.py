@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import hashlib
 import json
 import os
@@ -155,6 +156,42 @@ def _metadata(task: Task, success: bool) -> dict:
                          "objects_family": 0, "objects_family_name": task.object}}
 
 
+@functools.lru_cache(maxsize=1)
+def _expert_batch(tasks: tuple[Task, ...], num_worlds: int, height: int, width: int,
+                  embedding_shape: tuple[int, int], embedding_bytes: bytes):
+  """(env, jitted batch program) of the scripted expert on ``tasks``.
+
+  The program maps (reset keys [num_worlds], task ids [num_worlds]) to (success [num_worlds],
+  terminated [num_worlds], trajectory): the expert's rollout of every task's longest step limit,
+  stopped when all worlds are done. Only the writer's side (action convention, labels, output
+  folder, episode count) differs between collections of the same tasks, worlds, image size and
+  float32 embeddings (passed as shape and bytes, to be hashable), so one entry is kept: a second
+  collection of the same scene in a process (a resumed or extended one, another convention)
+  reuses the compiled program instead of compiling it again.
+  """
+  embeddings = np.frombuffer(embedding_bytes, np.float32).reshape(embedding_shape)
+  env = ClassroomEnv(list(tasks), num_worlds, EnvConfig(height=height, width=width),
+                     embeddings=embeddings)
+  expert = ScriptedExpert(env)
+  num_steps = max(STEP_LIMITS[t.skill] for t in tasks)
+
+  def record(s):
+    return {"embedding": s.embedding, "robot": fractal_robot_state(env, s)}
+
+  @jax.jit
+  def run_batch(keys, task_ids):
+    start = env.reset(keys, task_ids)
+    agent = expert.init(start, jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys))
+    final, _, trajectory = rollout(env, expert.act, agent, start,
+                                   jax.random.fold_in(keys[0], 11), num_steps, record=record,
+                                   stop_when_done=True,
+                                   record_agent=lambda s: {"world_vector":
+                                                           s.intended_world_vector})
+    return final.success, final.terminated, trajectory
+
+  return env, run_batch
+
+
 def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: int, *,
                   num_worlds: int = 8, height: int = 256, width: int = 320, seed: int = 0,
                   name: str = DATASET_NAME, version: str = DATASET_VERSION,
@@ -196,25 +233,10 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
                        "another --out or the same arguments")
 
   cache = EmbeddingCache(encoder_impl, os.path.join(out_dir, "embeddings.json"))
-  env = ClassroomEnv(tasks, num_worlds, EnvConfig(height=height, width=width),
-                     embeddings=cache.table(
-                         list(dict.fromkeys(t.instruction for t in tasks))))
-  expert = ScriptedExpert(env)
-  num_steps = max(STEP_LIMITS[t.skill] for t in tasks)
-
-  def record(s):
-    return {"embedding": s.embedding, "robot": fractal_robot_state(env, s)}
-
-  @jax.jit
-  def run_batch(keys, task_ids):
-    start = env.reset(keys, task_ids)
-    agent = expert.init(start, jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys))
-    final, _, trajectory = rollout(env, expert.act, agent, start,
-                                   jax.random.fold_in(keys[0], 11), num_steps, record=record,
-                                   stop_when_done=True,
-                                   record_agent=lambda s: {"world_vector":
-                                                           s.intended_world_vector})
-    return final.success, final.terminated, trajectory
+  embeddings = np.asarray(cache.table(list(dict.fromkeys(t.instruction for t in tasks))),
+                          np.float32)
+  env, run_batch = _expert_batch(tuple(tasks), num_worlds, height, width, embeddings.shape,
+                                 embeddings.tobytes())
 
   writer = FractalRLDSWriter(out_dir, name, version, image_shape=(height, width, 3),
                              episodes_per_shard=episodes_per_shard,
