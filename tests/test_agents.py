@@ -51,15 +51,16 @@ def test_random_agent_and_policy_fn_agent():
   assert agent.name == "counter"
 
 
-def test_policy_agent_acts_with_the_params_it_is_given(tiny_config, tiny_network,
-                                                       tiny_variables):
+def test_policy_agent_acts_with_the_params_it_is_given(tiny_config, tiny_variables):
   # An agent of policy A given policy B's variables acts as B does (B.step, its own jitted
   # apply): what lets evaluations of later checkpoints share A's compiled rollout.
-  from robotics_transformer import models
   from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy
   policy_a = SequencePolicy(tiny_config, tiny_variables)
-  policy_b = SequencePolicy(tiny_config, models.init_variables(
-      tiny_network, tiny_config.model, jax.random.PRNGKey(7)))
+  # B: A's parameters moved by noise (a new init would compile one program per parameter).
+  rng = np.random.default_rng(7)
+  params_b = jax.tree.map(lambda p: p + 0.1 * rng.standard_normal(p.shape).astype(p.dtype),
+                          tiny_variables["params"])
+  policy_b = SequencePolicy(tiny_config, {**tiny_variables, "params": params_b})
   h, w, _ = policy_a.image_shape
   observation = {
       "image": jax.random.randint(jax.random.key(0), (2, h, w, 3), 0, 256).astype(jnp.uint8),
