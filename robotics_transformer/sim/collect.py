@@ -55,6 +55,7 @@ from robotics_transformer.sim.robot_state import fractal_robot_state
 from robotics_transformer.sim.rollout import rollout
 from robotics_transformer.sim.suites import parse_tasks  # also collect.parse_tasks for callers
 from robotics_transformer.sim.tasks import STEP_LIMITS, Task
+from robotics_transformer.specs import EMBEDDING_SIZE
 
 STATE_FILE = "collect_state.json"
 DATASET_NAME, DATASET_VERSION = "classroom_demos", "1.0.0"  # the defaults: <out>/<name>/<version>
@@ -158,18 +159,18 @@ def _metadata(task: Task, success: bool) -> dict:
 
 @functools.lru_cache(maxsize=1)
 def _expert_batch(tasks: tuple[Task, ...], num_worlds: int, height: int, width: int,
-                  embedding_shape: tuple[int, int], embedding_bytes: bytes):
+                  embedding_bytes: bytes):
   """(env, jitted batch program) of the scripted expert on ``tasks``.
 
   The program maps (reset keys [num_worlds], task ids [num_worlds]) to (success [num_worlds],
   terminated [num_worlds], trajectory): the expert's rollout of every task's longest step limit,
   stopped when all worlds are done. Only the writer's side (action convention, labels, output
   folder, episode count) differs between collections of the same tasks, worlds, image size and
-  float32 embeddings (passed as shape and bytes, to be hashable), so one entry is kept: a second
-  collection of the same scene in a process (a resumed or extended one, another convention)
-  reuses the compiled program instead of compiling it again.
+  float32 embeddings ([instructions, EMBEDDING_SIZE], as bytes to be hashable), so one entry
+  is kept: a second collection of the same scene in a process (a resumed or extended one,
+  another convention) reuses the compiled program instead of compiling it again.
   """
-  embeddings = np.frombuffer(embedding_bytes, np.float32).reshape(embedding_shape)
+  embeddings = np.frombuffer(embedding_bytes, np.float32).reshape(-1, EMBEDDING_SIZE)
   env = ClassroomEnv(list(tasks), num_worlds, EnvConfig(height=height, width=width),
                      embeddings=embeddings)
   expert = ScriptedExpert(env)
@@ -235,8 +236,7 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
   cache = EmbeddingCache(encoder_impl, os.path.join(out_dir, "embeddings.json"))
   embeddings = np.asarray(cache.table(list(dict.fromkeys(t.instruction for t in tasks))),
                           np.float32)
-  env, run_batch = _expert_batch(tuple(tasks), num_worlds, height, width, embeddings.shape,
-                                 embeddings.tobytes())
+  env, run_batch = _expert_batch(tuple(tasks), num_worlds, height, width, embeddings.tobytes())
 
   writer = FractalRLDSWriter(out_dir, name, version, image_shape=(height, width, 3),
                              episodes_per_shard=episodes_per_shard,
