@@ -6,6 +6,9 @@ wrote before it stopped using TensorFlow; tests against it are skipped without T
 """
 
 import os
+import subprocess
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -115,16 +118,42 @@ def test_array_record_round_trip(tmp_path):
                                 episode["action"]["world_vector"][3])
 
 
-def test_crash_keeps_finished_shards_and_resume_skips_them(tmp_path):
-  writer = rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE,
-                                         episodes_per_shard=2)
+# A child process opens a writer of the folder argv[1]; with argv[2] "crash" it adds five
+# episodes and dies without closing, with "wait" it waits for a line on stdin, then adds the
+# episode "child" and closes.
+_CHILD = """
+import os, sys
+import numpy as np
+from robotics_transformer.data import rlds_writer, synthetic
+shape = (8, 10, 3)
+writer = rlds_writer.FractalRLDSWriter(sys.argv[1], "toy", image_shape=shape,
+                                       episodes_per_shard=2)
+print("opened", flush=True)
+if sys.argv[2] == "crash":
   for i in range(5):
-    writer.add_episode(_episode(2, seed=i), key=f"ep{i}")
-  # Simulated crash (no close): episode ep4 is only buffered; a half-written shard remains.
+    writer.add_episode(synthetic.synthetic_episode(np.random.default_rng(i), 2, shape),
+                       key=f"ep{i}")
+  os._exit(1)  # killed: no close, the fifth episode only buffered
+sys.stdin.readline()
+writer.add_episode(synthetic.synthetic_episode(np.random.default_rng(0), 2, shape), key="child")
+writer.close()
+"""
+
+
+def _child(tmp_path, mode):
+  return subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path), mode],
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def test_crash_keeps_finished_shards_and_resume_skips_them(tmp_path):
+  child = _child(tmp_path, "crash")
+  assert child.wait(timeout=120) == 1
+  dataset_dir = rlds_writer.dataset_folder(tmp_path, "toy", "1.0.0")
+  # A half-written shard of the crash, as a kill during a write leaves it.
   for leftover in ("toy-train.tfrecord-00002", "toy-train.tfrecord-00002.tmp"):
-    with open(os.path.join(writer.dataset_dir, leftover), "wb") as f:
+    with open(os.path.join(dataset_dir, leftover), "wb") as f:
       f.write(b"half a shard")
-  assert len(sources.EpisodeSource(writer.dataset_dir)) == 4  # finished shards only
+  assert len(sources.EpisodeSource(dataset_dir)) == 4  # finished shards only
   resumed = rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE,
                                           episodes_per_shard=2)
   assert resumed.completed_keys == {"ep0", "ep1", "ep2", "ep3"}
@@ -139,11 +168,46 @@ def test_crash_keeps_finished_shards_and_resume_skips_them(tmp_path):
   assert len(sources.EpisodeSource(resumed.dataset_dir)) == 7
 
 
+def test_a_writer_of_another_process_is_waited_for_then_resumed(tmp_path, capsys):
+  child = _child(tmp_path, "wait")
+  try:
+    assert child.stdout.readline().strip() == "opened"
+    opened = {}
+    thread = threading.Thread(target=lambda: opened.setdefault(
+        "writer", rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE,
+                                                episodes_per_shard=2)))
+    thread.start()
+    thread.join(timeout=1.0)
+    assert thread.is_alive()  # waiting for the child's writer
+    child.stdin.write("go\n")
+    child.stdin.flush()
+    assert child.wait(timeout=120) == 0
+    thread.join(timeout=60)
+  finally:
+    child.kill()
+  # Opened only after the child had written and closed: it resumes the child's episode.
+  assert opened["writer"].completed_keys == {"child"}
+  opened["writer"].close()
+  assert "waiting for the other process that holds" in capsys.readouterr().err
+
+
+def test_a_second_writer_in_one_process_is_refused_until_the_first_closes(tmp_path):
+  first = rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE)
+  with pytest.raises(RuntimeError, match="already holds .*rlds_writer.lock"):
+    rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE)
+  first.add_episode(_episode(1), key="a")
+  first.close()
+  with rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE) as second:
+    assert second.completed_keys == {"a"}
+
+
 def test_resume_with_other_config_is_refused(tmp_path):
   with rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE) as writer:
     writer.add_episode(_episode(1))
   with pytest.raises(ValueError, match="image_shape"):
     rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=(8, 12, 3))
+  # The refused writer let go of the folder.
+  rlds_writer.FractalRLDSWriter(tmp_path, "toy", image_shape=SHAPE).close()
 
 
 def _steps_with(path, value, num_steps=3):

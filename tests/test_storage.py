@@ -186,3 +186,20 @@ def test_writing_to_remote_storage_is_refused_before_any_file(tmp_path, monkeypa
   with pytest.raises(ValueError, match=r"TFRecord file 'gs://bucket/x.tfrecord'"):
     tfrecord.write_tfrecord("gs://bucket/x.tfrecord", [b"record"])
   assert os.listdir(tmp_path) == []
+
+
+def test_exclusive_refuses_a_second_holder_in_one_process_and_lets_go_on_error(tmp_path):
+  lock = tmp_path / "sub" / "x.lock"
+  with pytest.raises(ZeroDivisionError):
+    with storage.exclusive(lock, "the test folder"):
+      with pytest.raises(RuntimeError, match=r"the test folder: this process already holds"):
+        with storage.exclusive(lock, "the test folder"):
+          pass
+      1 / 0
+  # Released by the error: another process can take it without waiting.
+  taken = subprocess.run(
+      [sys.executable, "-c", "import fcntl, sys; f = open(sys.argv[1], 'a'); "
+       "fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)", str(lock)], timeout=60)
+  assert taken.returncode == 0
+  with storage.exclusive(lock, "the test folder"):
+    pass

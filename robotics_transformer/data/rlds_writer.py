@@ -39,7 +39,9 @@ resumes it: the configuration must match the recorded one (clear error otherwise
 temporary files and shard files not recorded in the state are deleted, and
 ``completed_keys`` / ``num_episodes`` report what is already written, so a re-run skips it.
 Episodes of a shard that was not finished when the process died are lost and must be
-re-generated (they are not in ``completed_keys``). One writer per folder at a time.
+re-generated (they are not in ``completed_keys``). One writer per folder at a time: a writer
+holds ``rlds_writer.lock`` there from its opening to its close, and a second one (another
+process resuming the same collection) waits for it, then resumes what the first wrote.
 
 No TensorFlow: images are encoded with Pillow (:func:`image_ops.encode_image`), examples
 serialised by TFDS's ``ExampleSerializer`` (its own copy of the ``tf.train.Example`` proto) and
@@ -50,9 +52,11 @@ serialised deterministically, so the same on every run.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
+import shutil
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -75,6 +79,9 @@ __all__ = [
 ]
 
 STATE_FILENAME = "rlds_writer_state.json"
+# Held by a writer from its opening to its close (``storage.exclusive``).
+LOCK_FILENAME = "rlds_writer.lock"
+_INFO_STAGING = ".dataset_info.staging"
 _STATE_FORMAT = 1
 _FILE_FORMATS = ("tfrecord", "array_record")
 # The template of TFDS's SequentialWriter: shard files need no total count.
@@ -298,7 +305,15 @@ def write_dataset_info(dataset_dir: str, name: str, version: str,
   info.set_splits(tfds.core.SplitDict([tfds.core.SplitInfo(
       name=split, shard_lengths=list(shard_lengths), num_bytes=int(num_bytes),
       filename_template=shard_template(dataset_dir, name, split, file_format))]))
-  info.write_to_directory(dataset_dir)
+  # Written aside, then renamed into place file by file: a reader opening the folder meanwhile
+  # (a training process on a collection being resumed) never sees a half-written JSON.
+  staging = os.path.join(dataset_dir, _INFO_STAGING)
+  shutil.rmtree(staging, ignore_errors=True)
+  os.makedirs(staging)
+  info.write_to_directory(staging)
+  for filename in os.listdir(staging):
+    os.replace(os.path.join(staging, filename), os.path.join(dataset_dir, filename))
+  os.rmdir(staging)
 
 
 class FractalRLDSWriter:
@@ -344,11 +359,18 @@ class FractalRLDSWriter:
     self._pending: list[tuple[str, bytes]] = []
     self._closed = False
     os.makedirs(self._dir, exist_ok=True)
-    self._shards: list[dict[str, Any]] = self._load_state()
-    self._keys: set[str] = {k for shard in self._shards for k in shard["keys"]}
-    self._remove_unrecorded_files()
-    self._save_state()
-    self._write_dataset_info()
+    self._lock = contextlib.ExitStack()
+    self._lock.enter_context(storage.exclusive(os.path.join(self._dir, LOCK_FILENAME),
+                                               f"FractalRLDSWriter({self._dir})"))
+    try:
+      self._shards: list[dict[str, Any]] = self._load_state()
+      self._keys: set[str] = {k for shard in self._shards for k in shard["keys"]}
+      self._remove_unrecorded_files()
+      self._save_state()
+      self._write_dataset_info()
+    except BaseException:
+      self._lock.close()
+      raise
 
   # --- public API -------------------------------------------------------------------------
 
@@ -408,10 +430,14 @@ class FractalRLDSWriter:
     self._write_dataset_info()
 
   def close(self) -> None:
-    """Writes the last (partial) shard and the final dataset_info. Idempotent."""
+    """Writes the last (partial) shard and the final dataset_info, then lets another writer
+    open the folder. Idempotent."""
     if not self._closed:
-      self.flush()
-      self._closed = True
+      try:
+        self.flush()
+      finally:
+        self._closed = True
+        self._lock.close()
 
   def __enter__(self) -> "FractalRLDSWriter":
     return self

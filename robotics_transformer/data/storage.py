@@ -11,13 +11,19 @@ Positioned reads (:class:`RandomAccessFile`): a local file through ``os.pread`` 
 descriptor (no shared file position, so no lock); a remote one through seek + read on one
 epath file object under a lock, one read call per record (docs/data_pipeline.md, "Remote
 datasets", says what that costs).
+
+Writers of one local folder take turns through :func:`exclusive` (an ``flock`` on a lock file).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import re
+import sys
 import threading
+from collections.abc import Iterator
 
 from etils import epath
 
@@ -114,3 +120,42 @@ class RandomAccessFile:
     elif self._file is not None:
       self._file.close()
       self._file = None
+
+
+# Lock files this process holds through `exclusive`: a second holder in the same process would
+# wait for itself (flock conflicts between two descriptors of one file), so it is refused.
+_HELD: set[str] = set()
+_HELD_GUARD = threading.Lock()
+
+
+@contextlib.contextmanager
+def exclusive(lock_path: str | os.PathLike, what: str) -> Iterator[None]:
+  """Holds an exclusive ``flock`` on the local file ``lock_path`` (created if missing) for the
+  ``with`` block, so that processes writing one folder take turns instead of interleaving.
+
+  Another process's holder is waited for, with one line on stderr naming ``what`` and the
+  file. A second ``exclusive`` of the same file in this process raises RuntimeError instead of
+  waiting for itself. The lock dies with its process, so a crashed holder never blocks a rerun.
+  """
+  lock_path = os.path.abspath(os.fspath(lock_path))
+  with _HELD_GUARD:
+    if lock_path in _HELD:
+      raise RuntimeError(f"{what}: this process already holds {lock_path}; close the first "
+                         "writer of that folder before opening another")
+    _HELD.add(lock_path)
+  try:
+    os.makedirs(os.path.dirname(lock_path), exist_ok=True)
+    with open(lock_path, "a") as lock:
+      try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+      except BlockingIOError:
+        print(f"{what}: waiting for the other process that holds {lock_path}", file=sys.stderr,
+              flush=True)
+        fcntl.flock(lock, fcntl.LOCK_EX)
+      try:
+        yield
+      finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+  finally:
+    with _HELD_GUARD:
+      _HELD.discard(lock_path)

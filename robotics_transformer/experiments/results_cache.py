@@ -20,7 +20,6 @@ entry. Every ``paper_table.json`` written so far has this format (its rows have 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -28,6 +27,7 @@ from typing import Any
 
 import ml_collections
 
+from robotics_transformer.data import storage
 from robotics_transformer.evaluation import core as evaluation
 from robotics_transformer.evaluation import report
 from robotics_transformer.sequence_agent import checkpointing
@@ -67,13 +67,8 @@ def locked(path: str) -> Iterator[None]:
   """Holds an exclusive lock on the table JSON at ``path`` (``<path>.lock``, ``flock``) so that
   processes writing rows into one table (e.g. two row lists run side by side on one machine)
   read and rewrite it one at a time."""
-  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-  with open(path + ".lock", "w") as lock:
-    fcntl.flock(lock, fcntl.LOCK_EX)
-    try:
-      yield
-    finally:
-      fcntl.flock(lock, fcntl.LOCK_UN)
+  with storage.exclusive(path + ".lock", f"the table {path}"):
+    yield
 
 
 def finished_rows(path: str, keyed_on_evaluation: bool = False) -> dict[str, dict]:

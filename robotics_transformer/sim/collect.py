@@ -15,7 +15,8 @@ so it is reproducible from (task, seed, e). Only successful episodes are kept un
 ``keep_failures``; collection continues until ``episodes`` are written. Resumable: the RLDS
 writer keeps finished shards; a re-run with the same arguments skips episodes already written
 and batches already known to hold only failures (``<out>/collect_state.json``), and raises if
-the arguments differ.
+the arguments differ. A second collector of the same ``<out>`` (another process) waits for the
+first (``<out>/collect.lock``), then resumes it, simulating nothing if it is complete.
 
 ``action_convention`` picks how actions are stored (:data:`ACTION_CONVENTIONS`): ``"rt1"``
 (default) writes the RT-1 action dict as the experts produced it; ``"kuka"`` writes it in the
@@ -46,6 +47,7 @@ import tqdm
 from absl import flags
 
 from robotics_transformer import cli
+from robotics_transformer.data import storage
 from robotics_transformer.data.adapters import to_kuka_convention
 from robotics_transformer.data.rlds_writer import FractalRLDSWriter
 from robotics_transformer.sim.embeddings import EmbeddingCache, make_encoder
@@ -58,6 +60,7 @@ from robotics_transformer.sim.tasks import STEP_LIMITS, Task
 from robotics_transformer.specs import EMBEDDING_SIZE
 
 STATE_FILE = "collect_state.json"
+LOCK_FILE = "collect.lock"
 DATASET_NAME, DATASET_VERSION = "classroom_demos", "1.0.0"  # the defaults: <out>/<name>/<version>
 LABELS = ("executed", "intended")
 # How actions are stored: name -> function of the RT-1 action dict {key: [T, dim]}.
@@ -220,101 +223,104 @@ def collect_demos(out_dir: str | os.PathLike, tasks: Sequence[Task], episodes: i
     raise ValueError("tasks: expected at least one task")
   out_dir = os.fspath(out_dir)
   os.makedirs(out_dir, exist_ok=True)
-  encoder_impl = make_encoder(encoder)
-  fingerprint = _config_fingerprint(tasks, seed, height, width, encoder_impl.name,
-                                    keep_failures, action_convention, labels, schedule)
-  state_path = os.path.join(out_dir, STATE_FILE)
-  state = {"fingerprint": fingerprint, "failed": {}, "attempted_batches": []}
-  if os.path.exists(state_path):
-    with open(state_path) as f:
-      state = json.load(f)
-    if state["fingerprint"] != fingerprint:
-      raise ValueError(f"{out_dir} holds a collection with different tasks, seed, image size, "
-                       "encoder, keep_failures, action_convention, labels or schedule; use "
-                       "another --out or the same arguments")
+  # One collector per folder: a second process (e.g. two row runners started on one
+  # machine) waits, then finds the collection finished instead of interleaving its state.
+  with storage.exclusive(os.path.join(out_dir, LOCK_FILE), f"collect_demos({out_dir})"):
+    encoder_impl = make_encoder(encoder)
+    fingerprint = _config_fingerprint(tasks, seed, height, width, encoder_impl.name,
+                                      keep_failures, action_convention, labels, schedule)
+    state_path = os.path.join(out_dir, STATE_FILE)
+    state = {"fingerprint": fingerprint, "failed": {}, "attempted_batches": []}
+    if os.path.exists(state_path):
+      with open(state_path) as f:
+        state = json.load(f)
+      if state["fingerprint"] != fingerprint:
+        raise ValueError(f"{out_dir} holds a collection with different tasks, seed, image size, "
+                         "encoder, keep_failures, action_convention, labels or schedule; use "
+                         "another --out or the same arguments")
 
-  cache = EmbeddingCache(encoder_impl, os.path.join(out_dir, "embeddings.json"))
-  embeddings = np.asarray(cache.table(list(dict.fromkeys(t.instruction for t in tasks))),
-                          np.float32)
-  env, run_batch = _expert_batch(tuple(tasks), num_worlds, height, width, embeddings.tobytes())
+    cache = EmbeddingCache(encoder_impl, os.path.join(out_dir, "embeddings.json"))
+    embeddings = np.asarray(cache.table(list(dict.fromkeys(t.instruction for t in tasks))),
+                            np.float32)
+    env, run_batch = _expert_batch(tuple(tasks), num_worlds, height, width, embeddings.tobytes())
 
-  writer = FractalRLDSWriter(out_dir, name, version, image_shape=(height, width, 3),
-                             episodes_per_shard=episodes_per_shard,
-                             description=f"Scripted-expert demos of {len(tasks)} classroom "
-                                         "tasks (robotics_transformer.sim).")
-  done_batches = set(state["attempted_batches"])
-  bar = tqdm.tqdm(total=episodes, initial=min(writer.num_episodes, episodes),
-                  desc="demo episodes", disable=not progress)
+    writer = FractalRLDSWriter(out_dir, name, version, image_shape=(height, width, 3),
+                               episodes_per_shard=episodes_per_shard,
+                               description=f"Scripted-expert demos of {len(tasks)} classroom "
+                                           "tasks (robotics_transformer.sim).")
+    done_batches = set(state["attempted_batches"])
+    bar = tqdm.tqdm(total=episodes, initial=min(writer.num_episodes, episodes),
+                    desc="demo episodes", disable=not progress)
 
-  def episodes_of(batch):
-    """The episode indices run by ``batch``'s worlds and their RLDS keys."""
-    indices = [batch * num_worlds + w for w in range(num_worlds)]
-    return indices, [f"e{e:07d}" for e in indices]
+    def episodes_of(batch):
+      """The episode indices run by ``batch``'s worlds and their RLDS keys."""
+      indices = [batch * num_worlds + w for w in range(num_worlds)]
+      return indices, [f"e{e:07d}" for e in indices]
 
-  def batches_to_run():
-    """Batch indices in order, less those a resumed run has finished (every key written or
-    failed)."""
-    batch = 0
-    while True:
+    def batches_to_run():
+      """Batch indices in order, less those a resumed run has finished (every key written or
+      failed)."""
+      batch = 0
+      while True:
+        completed = writer.completed_keys
+        if not (batch in done_batches and all(k in completed or k in state["failed"]
+                                              for k in episodes_of(batch)[1])):
+          yield batch
+        batch += 1
+
+    def launch(batch):
+      """Dispatches ``batch``'s rollouts (asynchronously: JAX returns before they finish)."""
+      indices, _ = episodes_of(batch)
+      task_ids = np.asarray([task_of_episode(e) for e in indices], np.int32)
+      keys = jnp.stack([jax.random.fold_in(jax.random.key(seed), e) for e in indices])
+      return batch, task_ids, run_batch(keys, jnp.asarray(task_ids))
+
+    def write(batch, task_ids, outputs):
+      """Writes ``batch``'s successful episodes (up to ``episodes``) and records the batch."""
+      success, terminated, trajectory = jax.tree.map(np.asarray, outputs)
+      lengths = trajectory["active"].sum(axis=0)
       completed = writer.completed_keys
-      if not (batch in done_batches and all(k in completed or k in state["failed"]
-                                            for k in episodes_of(batch)[1])):
-        yield batch
-      batch += 1
-
-  def launch(batch):
-    """Dispatches ``batch``'s rollouts (asynchronously: JAX returns before they finish)."""
-    indices, _ = episodes_of(batch)
-    task_ids = np.asarray([task_of_episode(e) for e in indices], np.int32)
-    keys = jnp.stack([jax.random.fold_in(jax.random.key(seed), e) for e in indices])
-    return batch, task_ids, run_batch(keys, jnp.asarray(task_ids))
-
-  def write(batch, task_ids, outputs):
-    """Writes ``batch``'s successful episodes (up to ``episodes``) and records the batch."""
-    success, terminated, trajectory = jax.tree.map(np.asarray, outputs)
-    lengths = trajectory["active"].sum(axis=0)
-    completed = writer.completed_keys
-    for w, key in enumerate(episodes_of(batch)[1]):
-      if writer.num_episodes >= episodes:
-        break
-      task = tasks[task_ids[w]]
-      if key in completed:
-        continue
-      if not success[w]:
-        state["failed"][key] = task.skill.label
-        if not keep_failures:
+      for w, key in enumerate(episodes_of(batch)[1]):
+        if writer.num_episodes >= episodes:
+          break
+        task = tasks[task_ids[w]]
+        if key in completed:
           continue
-      writer.add_episode(
-          _episode_steps(trajectory, w, int(lengths[w]), task.instruction, bool(success[w]),
-                         bool(terminated[w]), ACTION_CONVENTIONS[action_convention], labels),
-          episode_metadata=_metadata(task, bool(success[w])), key=key)
-      bar.update(1)
-    state["attempted_batches"] = sorted(done_batches | {batch})
-    done_batches.add(batch)
-    _save_json(state_path, state)
+        if not success[w]:
+          state["failed"][key] = task.skill.label
+          if not keep_failures:
+            continue
+        writer.add_episode(
+            _episode_steps(trajectory, w, int(lengths[w]), task.instruction, bool(success[w]),
+                           bool(terminated[w]), ACTION_CONVENTIONS[action_convention], labels),
+            episode_metadata=_metadata(task, bool(success[w])), key=key)
+        bar.update(1)
+      state["attempted_batches"] = sorted(done_batches | {batch})
+      done_batches.add(batch)
+      _save_json(state_path, state)
 
-  with writer:
-    order = batches_to_run()
-    current = launch(next(order)) if writer.num_episodes < episodes else None
-    while current is not None:
-      # The next batch simulates on the device while this one is encoded and written on the
-      # host (the writer's JPEG encoding and serialisation: ~15 ms an episode of 35 steps at
-      # 128 x 160 on one core), when this one cannot finish the collection: no batch is
-      # dispatched that is not needed (one left running would outlive the simulator).
-      ahead = (launch(next(order)) if writer.num_episodes + num_worlds < episodes else None)
-      write(*current)
-      if ahead is None and writer.num_episodes < episodes:
-        ahead = launch(next(order))
-      current = ahead
-  bar.close()
-  failures: dict[str, int] = {}
-  for skill in state["failed"].values():
-    failures[skill] = failures.get(skill, 0) + 1
-  result = CollectResult(writer.dataset_dir, writer.num_episodes,
-                         len(done_batches) * num_worlds, failures)
-  _write_card(out_dir, result, tasks, seed, height, width, encoder_impl.name, env.substeps,
-              keep_failures, action_convention, labels, schedule)
-  return result
+    with writer:
+      order = batches_to_run()
+      current = launch(next(order)) if writer.num_episodes < episodes else None
+      while current is not None:
+        # The next batch simulates on the device while this one is encoded and written on the
+        # host (the writer's JPEG encoding and serialisation: ~15 ms an episode of 35 steps at
+        # 128 x 160 on one core), when this one cannot finish the collection: no batch is
+        # dispatched that is not needed (one left running would outlive the simulator).
+        ahead = (launch(next(order)) if writer.num_episodes + num_worlds < episodes else None)
+        write(*current)
+        if ahead is None and writer.num_episodes < episodes:
+          ahead = launch(next(order))
+        current = ahead
+    bar.close()
+    failures: dict[str, int] = {}
+    for skill in state["failed"].values():
+      failures[skill] = failures.get(skill, 0) + 1
+    result = CollectResult(writer.dataset_dir, writer.num_episodes,
+                           len(done_batches) * num_worlds, failures)
+    _write_card(out_dir, result, tasks, seed, height, width, encoder_impl.name, env.substeps,
+                keep_failures, action_convention, labels, schedule)
+    return result
 
 
 def _save_json(path: str, payload: dict) -> None:
