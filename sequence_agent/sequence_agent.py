@@ -193,6 +193,45 @@ def eval_step(network: nn.Module, variables: Mapping[str, Any], batch: Batch,
   return metrics
 
 
+def fed_back_metrics(network: nn.Module, variables: Mapping[str, Any], batch: Batch) -> Metrics:
+  """Action-token accuracy at each window's last frame with the network's own actions fed back.
+
+  The network decodes the window frame by frame from an empty state through its inference
+  path (``initial_state``, then ``infer_step`` per frame, as ``SequencePolicy`` steps it in
+  closed loop). The frames are the demo's, but the action tokens it conditions on are its
+  own predictions. ``eval_step``'s ``accuracy/step_{T-1}`` scores the same frames and targets
+  with the demo's actions fed instead (teacher forcing). The gap between the two is what
+  feeding back its own actions costs. A network that never sees its action tokens (RT-1 zeroes
+  their embeddings) scores the same on both, up to float rounding.
+
+  Args:
+    network: a module with ``initial_state(B)``, ``infer_step`` (aux ``action_tokens`` [B, A])
+      and ``action_tokenizer``.
+    variables: ``{"params": ..., "batch_stats": ...}``.
+    batch: the training-batch structure (``observation`` ``image`` uint8 [B, T, H, W, 3] and
+      ``natural_language_embedding`` [B, T, D], ``action`` [B, T, ...], ``pad_mask`` [B, T],
+      ``loss_mask`` [B]).
+
+  Returns:
+    ``{"fed_back/accuracy": (correct tokens, tokens)}`` over the last frames with weight
+    ``pad_mask[:, -1] * loss_mask``.
+  """
+  variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+  observation = batch["observation"]
+  frames = {key: jnp.moveaxis(observation[key], 1, 0)
+            for key in ("image", "natural_language_embedding")}  # [T, B, ...]
+
+  def step(state, frame):
+    _, state, aux = network.apply(variables, frame, state, method="infer_step")
+    return state, aux["action_tokens"]
+
+  _, tokens = jax.lax.scan(step, network.initial_state(batch["pad_mask"].shape[0]), frames)
+  labels = network.action_tokenizer.tokenize(jax.tree.map(lambda x: x[:, -1], batch["action"]))
+  weights = loss_weights(batch["pad_mask"], batch["loss_mask"])[:, -1]  # [B]
+  correct = (tokens[-1] == labels).astype(jnp.float32) * weights[:, None]
+  return {"fed_back/accuracy": _pair(jnp.sum(correct), jnp.sum(weights) * labels.shape[-1])}
+
+
 def split_microbatches(batch: Batch, k: int) -> Batch:
   """Batch [B, ...] -> [k, B / k, ...]; micro-batch i holds windows j with j % k == i."""
   def split(x):

@@ -222,6 +222,19 @@ def test_orderings_compare_rt1_with_each_row_per_suite():
   assert pt.orderings_markdown(rows[1:]) == ""  # no rt1 row: nothing to order
 
 
+def test_fed_back_table_lists_the_rows_that_measured_it():
+  rows = [{"row": "rt1", "held_out": {"accuracy": 0.78, "last_frame/accuracy": 0.8,
+                                      "fed_back/accuracy": 0.8}},
+          {"row": "bcz", "held_out": {"accuracy": 0.2}},      # measured before it existed
+          {"row": "gato", "held_out": {"accuracy": 0.84, "last_frame/accuracy": 0.845,
+                                       "fed_back/accuracy": 0.3}},
+          {"row": "data:100", "same_as": "rt1", "held_out": {"last_frame/accuracy": 0.8,
+                                                             "fed_back/accuracy": 0.8}}]
+  assert pt.fed_back_markdown(rows).splitlines()[2:] == [
+      "| rt1 | 80.0% | 80.0% | +0.0 |", "| gato | 84.5% | 30.0% | -54.5 |"]
+  assert pt.fed_back_markdown(rows[1:2]) == ""
+
+
 def test_table_only_rewrites_the_table_from_the_json_and_runs_nothing(script, tmp_path,
                                                                       monkeypatch, capsys):
   def fail(*args, **kwargs):

@@ -70,17 +70,26 @@ class _SignNetwork:
             "action_loss": jnp.zeros(x.shape)}
 
 
+def _toy_rt1_config(tmp_path, **kwargs):
+  """(rt1 training config at the tiny scale, its datasets) on a synthetic dataset of
+  ``synthetic.write_synthetic_dataset(**kwargs)`` evaluated on all of it, one worker."""
+  from robotics_transformer.data import synthetic
+  folder = synthetic.write_synthetic_dataset(tmp_path, "toy", image_encoding="png", **kwargs)
+  height, width, _ = kwargs["image_shape"]
+  scale = row_training.Scale("tiny", height, width, "pick", demos=kwargs["num_episodes"],
+                             steps=1, batch_size=4, episodes=1, num_worlds=1)
+  datasets = {"toy": data_config.dataset_config(folder, eval_split="train")}
+  config = row_training.training_config("rt1", scale, datasets)
+  config.data.num_workers = 1
+  return config, datasets
+
+
 def test_offline_metrics_weights_real_frames_of_non_final_windows(tmp_path):
   from types import SimpleNamespace
 
   from robotics_transformer.data import synthetic
   kwargs = dict(num_episodes=3, steps_per_episode=(3, 8), image_shape=(8, 10, 3), seed=4)
-  folder = synthetic.write_synthetic_dataset(tmp_path, "toy", image_encoding="png", **kwargs)
-  scale = row_training.Scale("tiny", 8, 10, "pick", demos=3, steps=1, batch_size=4, episodes=1,
-                               num_worlds=1)
-  datasets = {"toy": data_config.dataset_config(folder, eval_split="train")}
-  config = row_training.training_config("rt1", scale, datasets)
-  config.data.num_workers = 1
+  config, datasets = _toy_rt1_config(tmp_path, **kwargs)
   config.data.mask_last_step = True   # the original's mask: windows ending on is_last weigh 0
   policy = SimpleNamespace(network=_SignNetwork(), variables={"params": {}, "batch_stats": {}})
   got = row_training.offline_metrics(policy, config, datasets)
@@ -115,3 +124,22 @@ def test_demos_are_collected_with_the_scales_settings(scale, worlds, monkeypatch
   # The small scale: the GPU recipe's demos (expert's intended actions, skill-balanced).
   assert (s.labels, s.schedule) == (("intended", "skills") if scale == "small"
                                     else ("executed", "tasks"))
+
+
+def test_offline_metrics_fed_back_equals_teacher_forced_for_rt1(tmp_path):
+  # RT-1 zeroes its action tokens, so decoding the windows in closed loop from an empty state
+  # must score what its training call scores at their last frames.
+  from types import SimpleNamespace
+
+  import baseline_testing
+  from robotics_transformer import models
+  config, datasets = _toy_rt1_config(tmp_path, num_episodes=2, steps_per_episode=(3, 5),
+                                     image_shape=(32, 40, 3), seed=2)
+  network = models.build_network(config.model)
+  # Output biases favour bins 0-2, so some predictions hit the labels (terminate classes).
+  variables = baseline_testing.random_variables(network, config.model, bias_low_bins=True)
+  got = row_training.offline_metrics(SimpleNamespace(network=network, variables=variables),
+                                     config, datasets, fed_back=True)
+  assert set(got) >= {"accuracy", "last_frame/accuracy", "fed_back/accuracy"}
+  assert got["fed_back/accuracy"] == pytest.approx(got["last_frame/accuracy"], abs=1e-6)
+  assert 0 < got["last_frame/accuracy"] < 1

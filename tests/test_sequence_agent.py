@@ -10,6 +10,7 @@ import pytest
 
 from robotics_transformer import specs
 from robotics_transformer.sequence_agent import sequence_agent as sa
+import baseline_testing
 from fake_network import TOKENS_PER_IMAGE, FakeNetwork
 
 B, T, H, W = 4, 6, 8, 10
@@ -345,3 +346,54 @@ def test_step_with_a_nonfinite_input_is_skipped_and_counted(where, accumulation_
   assert sa.summarize(clean_metrics)["nonfinite_steps"] == 0.0
   leaves = jax.tree_util.tree_leaves(after.batch_stats)
   assert leaves and all(np.all(np.isfinite(x)) for x in leaves)
+
+
+def _small_batch(row, seed=0):
+  """A small network of ``row`` (baseline_testing), random variables, and a batch of three
+  two-frame windows: window 1's first frame padded, window 2 out of the loss."""
+  network, m = baseline_testing.small_network(row)
+  variables = baseline_testing.random_variables(network, m, seed, bias_low_bins=True)
+  obs, actions = baseline_testing.random_inputs(m, 3, baseline_testing.FRAMES, seed)
+  batch = {"observation": obs, "action": actions,
+           "pad_mask": jnp.asarray([[True, True], [False, True], [True, True]]),
+           "loss_mask": jnp.asarray([1.0, 1.0, 0.0])}
+  return network, variables, batch
+
+
+def _with_last_labels(batch, tokens):
+  """``batch`` whose last frame's actions tokenize to ``tokens`` [3, 4], except window 1's
+  first world_vector token, moved one bin: 4 + 3 of the 8 weighted tokens right."""
+  tokens = np.array(tokens)
+  tokens[1, 1] = tokens[1, 1] + 1 if tokens[1, 1] < 255 else tokens[1, 1] - 1
+  last = baseline_testing.actions_from_tokens(tokens)
+  actions = {k: batch["action"][k].at[:, -1].set(last[k]) for k in batch["action"]}
+  return {**batch, "action": actions}
+
+
+@pytest.mark.parametrize("row", ["rt1", "autoregressive_actions", "gato", "bcz"])
+def test_fed_back_accuracy_scores_the_closed_loop_decoding(row):
+  network, variables, batch = _small_batch(row)
+  # Reference: the deployed loop, frame by frame from an empty state, each step's own tokens
+  # kept in the state (what SequencePolicy.step does).
+  state = network.initial_state(3)
+  for t in range(baseline_testing.FRAMES):
+    frame = {k: batch["observation"][k][:, t] for k in ("image", "natural_language_embedding")}
+    _, state, aux = network.apply(variables, frame, state, method="infer_step")
+  batch = _with_last_labels(batch, aux["action_tokens"])
+  step = jax.jit(lambda v, b: sa.fed_back_metrics(network, v, b))
+  assert sa.summarize(step(variables, batch))["fed_back/accuracy"] == pytest.approx(7 / 8)
+
+
+@pytest.mark.parametrize("row", ["rt1", "bcz"])
+def test_fed_back_equals_teacher_forced_where_actions_are_not_inputs(row):
+  # RT-1 zeroes its action tokens and BC-Z takes none: the demo's actions or its own are the
+  # same input, so the closed-loop decoding scores what the training call does at frame T-1.
+  network, variables, batch = _small_batch(row, seed=1)
+  out = network.apply(variables, batch["observation"], batch["action"], train=False)
+  batch = _with_last_labels(batch, out["predicted_tokens"][:, -1])
+  metrics = sa.summarize(jax.jit(lambda v, b: {**sa.eval_step(network, v, b),
+                                               **sa.fed_back_metrics(network, v, b)})(
+                                                   variables, batch))
+  last = f"accuracy/step_{baseline_testing.FRAMES - 1}"
+  assert metrics[last] == pytest.approx(7 / 8)
+  assert metrics["fed_back/accuracy"] == pytest.approx(metrics[last])

@@ -126,8 +126,10 @@ def row_spec(run: Run, out: str, scale: row_training.Scale, dataset_dir: str,
 
 
 def held_out_metrics(policy, config: ml_collections.ConfigDict) -> dict[str, float]:
-  """Action-token accuracy / cross-entropy on the demos' eval split (``train[95%:]``)."""
-  return row_training.offline_metrics(policy, config, config.data.datasets)
+  """Action-token accuracy / cross-entropy on the demos' eval split (``train[95%:]``), and the
+  windows' last frames with the demo's actions fed against the network's own
+  (``row_training.offline_metrics(fed_back=True)``)."""
+  return row_training.offline_metrics(policy, config, config.data.datasets, fed_back=True)
 
 
 def _paper_cell(row: str) -> str:
@@ -184,6 +186,22 @@ def orderings_markdown(rows: Sequence[Mapping[str, Any]], reference: str = "rt1"
   return "\n".join(lines) + "\n"
 
 
+def fed_back_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+  """Per row with them, the held-out last-frame token accuracy with the demo's actions fed
+  (teacher forcing) and with the network's own fed back (closed loop), in points; "" when no
+  row has them (rows measured before they existed)."""
+  lines = ["| row | demo's actions fed | own actions fed back | difference (points) |",
+           "| --- | ---: | ---: | ---: |"]
+  for r in rows:
+    held_out = r.get("held_out", {})
+    if r.get("same_as") or "fed_back/accuracy" not in held_out:
+      continue
+    forced, own = held_out["last_frame/accuracy"], held_out["fed_back/accuracy"]
+    lines.append(f"| {r['row']} | {100 * forced:.1f}% | {100 * own:.1f}% | "
+                 f"{100 * (own - forced):+.1f} |")
+  return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+
+
 def markdown(rows: Sequence[Mapping[str, Any]], header: str) -> str:
   """Table 2's layout: success % [95% CI] (episodes) per suite, held-out token accuracy /
   cross-entropy, inference ms, parameters, train steps and wall time, the paper's numbers."""
@@ -202,6 +220,10 @@ def markdown(rows: Sequence[Mapping[str, Any]], header: str) -> str:
                  f"{_paper_cell(r['row'])} |")
   note = tables.device_note(rows, tables.device_name())
   orderings = orderings_markdown(rows)
+  fed_back = fed_back_markdown(rows)
   return ("\n".join(lines) + "\n" + ("\n" + note if note else "")
+          + ("\nHeld-out token accuracy at the windows' last frames, with the demo's actions "
+             "fed and with the policy's own fed back (closed loop on the demo's frames):\n\n"
+             + fed_back if fed_back else "")
           + ("\nThe paper's orderings (95% Wilson intervals; \"holds\" only where they are "
              "disjoint):\n\n" + orderings if orderings else ""))

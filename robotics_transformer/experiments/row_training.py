@@ -11,7 +11,6 @@ datasets differ. The policy checks and latency are in ``evaluation.comparison``.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from collections.abc import Mapping, Sequence
 
@@ -155,7 +154,8 @@ def train_model(config: ml_collections.ConfigDict, workdir: str, *,
 
 
 def offline_metrics(policy: SequencePolicy, config: ml_collections.ConfigDict,
-                    datasets: Mapping[str, ml_collections.ConfigDict]) -> dict[str, float]:
+                    datasets: Mapping[str, ml_collections.ConfigDict], *,
+                    fed_back: bool = False) -> dict[str, float]:
   """The network's action-token ``accuracy``, ``cross_entropy`` and ``bin_error/world_vector``
   (mean distance in bins of the predicted arm-translation tokens to the labels; the reach's
   precision, which exact-bin accuracy hides) in inference mode (the training loop's offline
@@ -165,15 +165,29 @@ def offline_metrics(policy: SequencePolicy, config: ml_collections.ConfigDict,
     policy: the trained policy (its network and variables are used).
     config: its training config (``config.data`` gives window length, image size, batch).
     datasets: label -> ``data.config.dataset_config(...)`` to evaluate on (e.g. one domain's).
+    fed_back: also ``last_frame/accuracy``, the windows' last frames with the demo's actions
+      fed (teacher forcing), and ``fed_back/accuracy``, the same frames decoded in closed loop
+      with the network's own actions fed back (``sequence_agent.fed_back_metrics``; T more
+      inference steps per window).
   """
   if not datasets:
     raise ValueError("datasets: expected at least one {label: dataset_config(...)}, got none")
   eval_config = ml_collections.ConfigDict(config.to_dict())
   eval_config.data.datasets = ml_collections.ConfigDict(dict(datasets))
   eval_config.train.eval_num_batches = None  # one full pass
-  # The training loop's offline evaluation with the free eval step (no optimiser needed).
-  eval_step = jax.jit(functools.partial(agent_lib.eval_step, policy.network))
-  metrics = loop.evaluate_offline(eval_step, policy.variables, eval_config,
+  network = policy.network
+
+  def step(variables, batch):
+    """The training loop's offline evaluation with the free eval step (no optimiser)."""
+    metrics = agent_lib.eval_step(network, variables, batch)
+    if fed_back:
+      metrics = {**metrics, **agent_lib.fed_back_metrics(network, variables, batch)}
+    return metrics
+
+  metrics = loop.evaluate_offline(jax.jit(step), policy.variables, eval_config,
                                   sharding.make_mesh())
-  return {k: metrics[k] for k in ("accuracy", "cross_entropy", "bin_error/world_vector")
-          if k in metrics}
+  if fed_back:
+    metrics["last_frame/accuracy"] = metrics[
+        f"accuracy/step_{config.data.time_sequence_length - 1}"]
+  return {k: metrics[k] for k in ("accuracy", "cross_entropy", "bin_error/world_vector",
+                                  "last_frame/accuracy", "fed_back/accuracy") if k in metrics}
