@@ -12,7 +12,14 @@ threads (a GPU's kernels and copies; not derived lines such as ``XLA Modules``, 
 whole programs), or all its events where it has no such thread; otherwise (XLA:CPU) the events
 that carry an ``hlo_op`` argument, i.e. XLA's thunks on the worker threads (not the runtime's
 waits, not the Python thread's dispatch). Busy time is the union of their intervals over all
-threads, so nested, overlapping or parallel events count once. Only the CPU form is tested
+threads, so nested, overlapping or parallel events count once.
+
+Host events: every other event of the host (``/host:...``) processes but the Python tracer's
+frames (names starting with ``$``): the runtime's dispatch (``PjitFunction(...)``, the execute
+calls that launch a GPU's kernels), its waits (``...::Await``) and its bookkeeping. Their
+costliest names per step say where a step whose compute is mostly idle spends its wall time:
+issuing work, or waiting on it. Host events nest (an execute call inside ``PjitFunction``), so
+each name's time is its own span and the names' times do not add up. Only the CPU form is tested
 here (no GPU in CI); the GPU form follows the thread names of XLA:GPU traces. Needs jax only
 (no TensorFlow, no TensorBoard).
 """
@@ -63,7 +70,9 @@ class StepProfile:
   ``busy_ms / wall_ms``; ``events_per_step``: compute events per step; ``ops``: the costliest
   names, most expensive first; ``kinds``: the same grouped by :func:`op_kind` (XLA numbers
   every instruction, so one name is usually one instruction); ``compute``: which events
-  counted (``"device"`` or ``"host"``, module docstring); ``trace``: the Perfetto trace read.
+  counted (``"device"`` or ``"host"``, module docstring); ``trace``: the Perfetto trace read;
+  ``host_ops``: the costliest host events by name (module docstring; empty in profiles
+  written before they were recorded).
   """
   steps: int
   wall_ms: float
@@ -74,6 +83,7 @@ class StepProfile:
   ops: tuple[OpCost, ...]
   kinds: tuple[OpCost, ...]
   trace: str
+  host_ops: tuple[OpCost, ...] = ()
 
   def to_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
@@ -82,7 +92,8 @@ class StepProfile:
   def from_dict(cls, d: dict[str, Any]) -> StepProfile:
     """The inverse of :meth:`to_dict` (e.g. a profile read back from a benchmark's JSON)."""
     return cls(**dict(d, ops=tuple(OpCost(**op) for op in d["ops"]),
-                      kinds=tuple(OpCost(**op) for op in d["kinds"])))
+                      kinds=tuple(OpCost(**op) for op in d["kinds"]),
+                      host_ops=tuple(OpCost(**op) for op in d.get("host_ops", ()))))
 
 
 def read_trace(path: str) -> list[Event]:
@@ -146,6 +157,13 @@ def compute_events(events: Sequence[Event]) -> tuple[str, list[Event]]:
   return "host", [e for e in events if e.hlo_op]
 
 
+def host_events(events: Sequence[Event]) -> list[Event]:
+  """The host events that are not compute (module docstring)."""
+  compute = set(map(id, compute_events(events)[1]))
+  return [e for e in events if e.process.startswith("/host:") and id(e) not in compute
+          and not e.name.startswith("$")]
+
+
 def summarize(events: Sequence[Event], steps: int, wall_s: float, trace: str = "",
               top: int = 12) -> StepProfile:
   """:class:`StepProfile` of ``steps`` traced steps that took ``wall_s`` seconds in all."""
@@ -157,7 +175,8 @@ def summarize(events: Sequence[Event], steps: int, wall_s: float, trace: str = "
   busy = busy_us((e.start_us, e.dur_us) for e in chosen) / 1e3 / steps
   wall_ms = 1e3 * wall_s / steps
   return StepProfile(steps, wall_ms, busy, busy / wall_ms, len(chosen) / steps, kind,
-                     costs(chosen, steps, str, top), costs(chosen, steps, op_kind, top), trace)
+                     costs(chosen, steps, str, top), costs(chosen, steps, op_kind, top), trace,
+                     costs(host_events(events), steps, str, top))
 
 
 def profile_steps(step: Callable[[], Any], steps: int, log_dir: str, top: int = 12
@@ -181,12 +200,16 @@ def profile_steps(step: Callable[[], Any], steps: int, log_dir: str, top: int = 
 
 
 def markdown(profile: StepProfile, title: str) -> str:
-  """``title``, a line of totals, and tables of the costliest kinds and events."""
+  """``title``, a line of totals, and tables of the costliest kinds and events, and of the
+  costliest host events (nested: their times overlap)."""
   lines = [f"{title}: {profile.steps} traced steps, wall {profile.wall_ms:.2f} ms/step, "
            f"{profile.compute} compute events busy {profile.busy_ms:.2f} ms/step "
            f"({100 * profile.busy_share:.0f}% of wall), {profile.events_per_step:.0f} events "
            "per step"]
-  for header, rows in (("kind", profile.kinds), ("event", profile.ops)):
+  for header, rows in (("kind", profile.kinds), ("event", profile.ops),
+                       ("host event (nested spans)", profile.host_ops)):
+    if not rows:
+      continue
     lines += ["", f"| {header} | ms/step | count/step | mean us |", "| --- | ---: | ---: | ---: |"]
     lines += [f"| `{op.name[:90]}` | {op.ms_per_step:.3f} | {op.count_per_step:.1f} | "
               f"{op.mean_us:.1f} |" for op in rows]

@@ -102,6 +102,32 @@ def test_summarize_without_a_device_takes_the_host_events_of_xla_instructions():
   assert [o.name for o in p.ops] == ["ynn_fusion", "add"]
 
 
+def test_host_events_are_the_dispatch_and_waits_not_compute_or_python_frames():
+  ev = profiling.Event
+  events = [
+      ev("/host:CPU", "python", "$bench.py:10 step", 0, 400),        # Python tracer frame
+      ev("/host:CPU", "python", "PjitFunction(step)", 0, 300),
+      ev("/host:CPU", "python", "ExecuteHelper", 50, 200),            # inside PjitFunction
+      ev("/host:CPU", "python", "CommonPjRtBuffer::Await", 300, 90),
+      ev("/host:CPU", "python", "PjitFunction(step)", 400, 100),
+      ev("/device:GPU:0", "Stream #7", "conv", 310, 60)]
+  p = profiling.summarize(events, steps=2, wall_s=1e-3)
+  assert [(o.name, o.ms_per_step, o.count_per_step, o.mean_us) for o in p.host_ops] == [
+      ("PjitFunction(step)", pytest.approx(0.2), 1.0, 200.0),
+      ("ExecuteHelper", pytest.approx(0.1), 0.5, 200.0),
+      ("CommonPjRtBuffer::Await", pytest.approx(0.045), 0.5, 90.0)]
+  assert [o.name for o in p.ops] == ["conv"]
+  text = profiling.markdown(p, "cell")
+  assert "| host event (nested spans) | ms/step |" in text and "`PjitFunction(step)`" in text
+  # A profile of a JSON written before host events were recorded reads back without them.
+  old = {k: v for k, v in p.to_dict().items() if k != "host_ops"}
+  assert profiling.StepProfile.from_dict(old).host_ops == ()
+  # On the CPU the compute events are host events too: they are not listed twice.
+  cpu = profiling.summarize([ev("/host:CPU", "python", "PjitFunction(step)", 0, 100),
+                             ev("/host:CPU", "worker", "add", 10, 30, "add")], 1, 1e-4)
+  assert [o.name for o in cpu.host_ops] == ["PjitFunction(step)"]
+
+
 @pytest.mark.parametrize("steps, wall_s, key", [(0, 1.0, "steps"), (1, 0.0, "wall_s")])
 def test_summarize_refuses_bad_totals(steps, wall_s, key):
   with pytest.raises(ValueError, match=key):
@@ -142,6 +168,9 @@ def test_a_cpu_trace_busy_time_grows_with_the_work(tmp_path):
   add(y).block_until_ready()
   tiny = profiling.profile_steps(lambda: add(y), 20, str(tmp_path / "tiny"))
   assert tiny.busy_share < 0.5 < profiles[4].busy_share, (tiny, profiles[4])
+  # Where its wall time goes instead: the runtime's dispatch of each call, on the host.
+  dispatch = [o for o in tiny.host_ops if o.name.startswith("PjitFunction")]
+  assert dispatch and dispatch[0].count_per_step >= 1.0, tiny.host_ops
 
 
 @pytest.mark.parametrize("name, kind", [
