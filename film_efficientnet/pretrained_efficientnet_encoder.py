@@ -9,19 +9,48 @@ import flax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from robotics_transformer.film_efficientnet.film_conditioning_layer import FilmConditioning
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
     BN_MOMENTUM, VARIANTS, EfficientNet)
 
 
+def _two_taps(size_in: int, size_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Per output index along one axis: the two input indices it interpolates and the weight of
+  the second, with half-pixel centres and edges clamped, in float32 as TF2's bilinear kernel
+  computes them (in float64 the weights differ by up to ~1e-5 at 300-pixel coordinates)."""
+  f32 = np.float32
+  scale = f32(size_in) / f32(size_out)
+  source = (np.arange(size_out, dtype=f32) + f32(0.5)) * scale - f32(0.5)
+  source = np.clip(source, f32(0), f32(size_in - 1))
+  low = np.floor(source)
+  high = np.minimum(low + 1, size_in - 1)
+  return low.astype(np.int32), high.astype(np.int32), (source - low).astype(f32)
+
+
+def _resize_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
+  """``x`` resized to ``size`` along ``axis``: two gathers and a weighted sum."""
+  low, high, weight = _two_taps(x.shape[axis], size)
+  shape = [1] * x.ndim
+  shape[axis] = size
+  weight = jnp.asarray(weight.reshape(shape), x.dtype)
+  a, b = jnp.take(x, low, axis=axis), jnp.take(x, high, axis=axis)
+  return a + (b - a) * weight
+
+
 def resize_bilinear(images: jax.Array, height: int, width: int) -> jax.Array:
-  """Bilinear resize with half-pixel centres and no anti-aliasing, as TF2's
-  ``tf.image.resize(..., method="bilinear")``."""
+  """Bilinear resize of [..., H, W, C] with half-pixel centres and no anti-aliasing, as TF2's
+  ``tf.image.resize(..., method="bilinear")``.
+
+  Separable, two input pixels per output pixel and axis, gathered: the same arithmetic as
+  ``jax.image.resize(method="linear", antialias=False)`` up to float rounding, whose
+  interpolation matrices become two dense float32 matmuls at the highest precision (on an
+  H100, 1.8 ms of a bfloat16 policy step at batch 256: `benchmarks/results/policy_profile_h100.md`).
+  """
   if images.shape[-3:-1] == (height, width):
     return images
-  shape = images.shape[:-3] + (height, width, images.shape[-1])
-  return jax.image.resize(images, shape, method="linear", antialias=False)
+  return _resize_axis(_resize_axis(images, images.ndim - 3, height), images.ndim - 2, width)
 
 
 class EfficientNetEncoder(nn.Module):
