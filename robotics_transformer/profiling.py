@@ -157,10 +157,11 @@ def compute_events(events: Sequence[Event]) -> tuple[str, list[Event]]:
   return "host", [e for e in events if e.hlo_op]
 
 
-def host_events(events: Sequence[Event]) -> list[Event]:
-  """The host events that are not compute (module docstring)."""
-  compute = set(map(id, compute_events(events)[1]))
-  return [e for e in events if e.process.startswith("/host:") and id(e) not in compute
+def host_events(events: Sequence[Event], compute: Sequence[Event]) -> list[Event]:
+  """The host events of ``events`` that are not among its ``compute`` events
+  (:func:`compute_events`) or the Python tracer's frames (module docstring)."""
+  counted = set(map(id, compute))
+  return [e for e in events if e.process.startswith("/host:") and id(e) not in counted
           and not e.name.startswith("$")]
 
 
@@ -176,7 +177,7 @@ def summarize(events: Sequence[Event], steps: int, wall_s: float, trace: str = "
   wall_ms = 1e3 * wall_s / steps
   return StepProfile(steps, wall_ms, busy, busy / wall_ms, len(chosen) / steps, kind,
                      costs(chosen, steps, str, top), costs(chosen, steps, op_kind, top), trace,
-                     costs(host_events(events), steps, str, top))
+                     costs(host_events(events, chosen), steps, str, top))
 
 
 def profile_steps(step: Callable[[], Any], steps: int, log_dir: str, top: int = 12
