@@ -8,9 +8,11 @@ sum of ``k * k`` strided slices of the padded input times one kernel row each::
     y[b, i, j, c] = sum_{di, dj} x_pad[b, i * s + di, j * s + dj, c] * w[di, dj, 0, c]
 
 which XLA fuses into elementwise loops. On XLA:CPU the grouped convolution's forward and
-backward passes are 5-12x slower than the shifted sums at the tiny EfficientNet's shapes
-(``benchmarks/depthwise_conv.py``), so ``"auto"`` (the default) takes ``"shifted"`` on the CPU
-backend and ``"grouped"`` elsewhere (cuDNN has depthwise kernels). Both give the same result up
+backward passes are 5-12x slower than the shifted sums at the tiny EfficientNet's shapes; on an
+H100 the bfloat16 ``rt1`` train step at batch 64 takes 188.4 ms grouped (cuDNN's depthwise
+kernels) and 266.0 ms shifted (``benchmarks/train_throughput.py --depthwise``;
+``benchmarks/results/train_profile_h100.md``). So ``"auto"`` (the default) takes ``"shifted"``
+on the CPU backend and ``"grouped"`` elsewhere. Both give the same result up
 to float summation order. Parameters are identical (``kernel`` [k, k, 1, C], as ``nn.Conv``),
 so checkpoints do not depend on the choice.
 """
@@ -23,6 +25,8 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from robotics_transformer.film_efficientnet import backend_choice
 
 IMPLEMENTATIONS = ("auto", "grouped", "shifted")
 PADDINGS = ("SAME", "VALID")
@@ -74,12 +78,8 @@ def depthwise_grouped(x: jax.Array, kernel: jax.Array, stride: int, padding: str
 
 def resolve_implementation(impl: str) -> str:
   """``impl`` with "auto" replaced by this backend's choice (module docstring)."""
-  if impl not in IMPLEMENTATIONS:
-    raise ValueError(f"depthwise implementation: expected one of {IMPLEMENTATIONS}, got "
-                     f"{impl!r}")
-  if impl == "auto":
-    return "shifted" if jax.default_backend() == "cpu" else "grouped"
-  return impl
+  return backend_choice.resolve("depthwise implementation", impl, IMPLEMENTATIONS,
+                                on_cpu="shifted", elsewhere="grouped")
 
 
 class DepthwiseConv(nn.Module):

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from robotics_transformer.film_efficientnet import backend_choice
 from robotics_transformer.film_efficientnet.film_conditioning_layer import FilmConditioning
 from robotics_transformer.film_efficientnet.film_efficientnet_encoder import (
     BN_MOMENTUM, VARIANTS, EfficientNet)
@@ -29,28 +30,54 @@ def _two_taps(size_in: int, size_out: int) -> tuple[np.ndarray, np.ndarray, np.n
   return low.astype(np.int32), high.astype(np.int32), (source - low).astype(f32)
 
 
-def _resize_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
-  """``x`` resized to ``size`` along ``axis``: two gathers and a weighted sum."""
+RESIZE_IMPLEMENTATIONS = ("auto", "gather", "matmul")
+
+
+def _resize_axis(x: jax.Array, axis: int, size: int, implementation: str) -> jax.Array:
+  """``x`` resized to ``size`` along ``axis`` (``x.ndim - 3`` or ``x.ndim - 2``): two gathers
+  and a weighted sum, or one matmul with the [size, x.shape[axis]] matrix of the same taps."""
   low, high, weight = _two_taps(x.shape[axis], size)
-  shape = [1] * x.ndim
-  shape[axis] = size
-  weight = jnp.asarray(weight.reshape(shape), x.dtype)
-  a, b = jnp.take(x, low, axis=axis), jnp.take(x, high, axis=axis)
-  return a + (b - a) * weight
+  if implementation == "gather":
+    shape = [1] * x.ndim
+    shape[axis] = size
+    weight = jnp.asarray(weight.reshape(shape), x.dtype)
+    a, b = jnp.take(x, low, axis=axis), jnp.take(x, high, axis=axis)
+    return a + (b - a) * weight
+  matrix = np.zeros((size, x.shape[axis]), np.float32)
+  rows = np.arange(size)
+  np.add.at(matrix, (rows, low), np.float32(1) - weight)
+  np.add.at(matrix, (rows, high), weight)
+  spec = "oh,...hwc->...owc" if axis == x.ndim - 3 else "ow,...hwc->...hoc"
+  return jnp.einsum(spec, jnp.asarray(matrix, x.dtype), x,
+                    precision=jax.lax.Precision.HIGHEST)
 
 
-def resize_bilinear(images: jax.Array, height: int, width: int) -> jax.Array:
+def resolve_resize_implementation(implementation: str) -> str:
+  """``implementation`` with "auto" replaced by this backend's choice (``resize_bilinear``)."""
+  return backend_choice.resolve("resize implementation", implementation, RESIZE_IMPLEMENTATIONS,
+                                on_cpu="gather", elsewhere="matmul")
+
+
+def resize_bilinear(images: jax.Array, height: int, width: int,
+                    implementation: str = "auto") -> jax.Array:
   """Bilinear resize of [..., H, W, C] with half-pixel centres and no anti-aliasing, as TF2's
-  ``tf.image.resize(..., method="bilinear")``.
+  ``tf.image.resize(..., method="bilinear")``: separable, two input pixels per output pixel and
+  axis, with TF's float32 coordinates and weights.
 
-  Separable, two input pixels per output pixel and axis, gathered: the same arithmetic as
-  ``jax.image.resize(method="linear", antialias=False)`` up to float rounding, whose
-  interpolation matrices become two dense float32 matmuls at the highest precision (on an
-  H100, 1.8 ms of a bfloat16 policy step at batch 256: `benchmarks/results/policy_profile_h100.md`).
+  ``implementation`` is how each axis is computed, the same arithmetic up to float rounding:
+  "gather" takes the two pixels and forms ``a + (b - a) * w`` (TF's kernel formula); "matmul"
+  multiplies by the dense interpolation matrix of the same weights at the highest precision,
+  as ``jax.image.resize`` does. "auto" (the default) takes "gather" on the CPU backend and
+  "matmul" elsewhere: on this project's 2-core CPU the gathers resized 32 frames 256 x 320 ->
+  300 x 300 7.7x faster than ``jax.image.resize``, while on an H100 the bfloat16 policy step at
+  batch 256 took 39.79 ms with the gathers and 37.22 ms with ``jax.image.resize``'s matmuls
+  (``benchmarks/results/policy_profile_h100.md``).
   """
+  implementation = resolve_resize_implementation(implementation)
   if images.shape[-3:-1] == (height, width):
     return images
-  return _resize_axis(_resize_axis(images, images.ndim - 3, height), images.ndim - 2, width)
+  x = _resize_axis(images, images.ndim - 3, height, implementation)
+  return _resize_axis(x, images.ndim - 2, width, implementation)
 
 
 class EfficientNetEncoder(nn.Module):
