@@ -6,10 +6,12 @@
 # on the same warm machine skip the compiles. The arguments run in /tmp/rt1pkg (the laid-out
 # package), not the repo root, whose robotics_transformer/ lacks the mapped subpackages and
 # would shadow it under `python -m`; relative config paths resolve the same there, and
-# $RT1_REPO names the repo root (for benchmarks/ scripts):
+# a benchmarks/ script is named by its absolute path, expanded by the calling shell (the
+# arguments are exec'd, not re-read by a shell, so a quoted '$RT1_REPO' stays literal);
+# $RT1_REPO names the repo root for the command's own use:
 #   bash benchmarks/device_run.sh python -m robotics_transformer.train \
 #       --config=robotics_transformer/configs/training.py:small --workdir=/tmp/w
-#   bash benchmarks/device_run.sh python '$RT1_REPO'/benchmarks/sim_throughput.py ...
+#   bash benchmarks/device_run.sh python "$PWD"/benchmarks/sim_throughput.py ...
 set -euo pipefail
 if [ ! -f /tmp/site/.installed ]; then
   bash benchmarks/install_device_site.sh
