@@ -6,7 +6,9 @@ A step at a small fraction of both bounds is bound by neither (launches, the hos
 
 - FLOPs: XLA's cost analysis of the program as lowered, before backend optimisation
   (:func:`lowered_flops`), because after compilation for a GPU convolutions are cuDNN custom
-  calls that the compiled module's cost analysis leaves out.
+  calls that the compiled module's cost analysis leaves out. Where the backend's cost analysis
+  gives no count, the lowered module's dots and convolutions are counted from its HLO text
+  (:func:`matmul_flops`), as XLA counts them.
 - Bytes: :func:`kernel_bytes` reads the *compiled* program's HLO text and adds up, for every
   instruction that runs as its own kernel (a fusion, a custom call, a copy, an unfused
   convolution, ...), the bytes of its operands and of its result: what the kernel reads from
@@ -36,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -95,7 +98,9 @@ def peaks(device_kind: str, dtype: str, tflops: float = 0.0,
 
 def lowered_flops(lowered: Any) -> float:
   """FLOPs of one call of a lowered (not yet compiled) jitted function, by XLA's cost analysis;
-  NaN where the backend gives no count.
+  where the backend gives no count (XLA:GPU in jax 0.11), :func:`matmul_flops` of the lowered
+  module: its dots and convolutions only, so a little less (the rt1 bf16 train step at batch 64,
+  lowered for the CPU: 4.79 TFLOP against XLA's 5.10, which adds the elementwise ops).
 
   Counted before backend optimisation on purpose: an H100 run of the rt1 train step at batch
   64 reported 0.86 TFLOP compiled against 5.10 TFLOP lowered (the EfficientNet-B3's
@@ -103,7 +108,10 @@ def lowered_flops(lowered: Any) -> float:
   """
   cost = lowered.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  return float((cost or {}).get("flops", float("nan")))
+  flops = float((cost or {}).get("flops", float("nan")))
+  if math.isnan(flops):
+    return matmul_flops(lowered.as_text(dialect="hlo"))
+  return flops
 
 
 # Bits per element of XLA's primitive types; sub-byte arrays are packed, rounded up to bytes.
@@ -122,7 +130,9 @@ _FREE_OPCODES = frozenset({
 _COMMENT = re.compile(r"/\*.*?\*/")
 _TRIP_COUNT = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?(?P<name>[^\s=]+)\s*=\s*(?P<rest>.*)$")
-_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?(?P<name>[^\s(]+)\s*\(.*\{\s*$")
+# A compiled module's computation header lists its parameters ("%f (p: f32[2]) -> f32[2] {"),
+# a lowered module's does not ("closed_call.1 {").
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?(?P<name>[^\s(]+)\s*(?:\(.*)?\{\s*$")
 
 
 def shape_bytes(shape: str, skip_workspace: bool = False) -> float:
@@ -225,13 +235,12 @@ def _computations(hlo_text: str) -> tuple[dict[str, list[_Instruction]], str]:
   return computations, entry
 
 
-def kernel_bytes(hlo_text: str) -> float:
-  """Bytes read and written by the kernels of a compiled HLO module (module docstring); NaN
-  where control flow makes it unknown.
-
-  Args:
-    hlo_text: ``compiled.as_text()`` of a jitted function.
-  """
+def _walk(hlo_text: str, cost: Callable[[_Instruction, dict[str, str]], float]) -> float:
+  """Sum of ``cost(instruction, shapes of its computation)`` over the instructions a call of the
+  module's entry runs: a ``call`` or ``async-start`` counts its callee, a ``while`` its body
+  times XLA's annotated trip count and its condition once more (NaN without one, unless
+  neither costs anything), a ``conditional`` makes the sum NaN (which branch runs is known only
+  at run time)."""
   computations, entry = _computations(hlo_text)
 
   def total(name: str) -> float:
@@ -240,32 +249,123 @@ def kernel_bytes(hlo_text: str) -> float:
     for ins in computations[name]:
       if ins.opcode == "conditional":
         return float("nan")
-      if ins.opcode in _FREE_OPCODES or ins.opcode.endswith("-done"):
-        continue
-      operand_bytes = [shape_bytes(shapes[o]) if o in shapes else 0.0 for o in ins.operands]
       if ins.opcode == "while":
-        trips = _TRIP_COUNT.search(ins.attributes)
-        if trips is None:
-          return float("nan")
         body, condition = (re.search(rf"\b{key}=%?([^\s,}}]+)", ins.attributes)[1]
                            for key in ("body", "condition"))
-        count += int(trips[1]) * total(body) + (int(trips[1]) + 1) * total(condition)
+        per_trip, test = total(body), total(condition)
+        trips = _TRIP_COUNT.search(ins.attributes)
+        if trips is not None:
+          count += int(trips[1]) * per_trip + (int(trips[1]) + 1) * test
+        elif per_trip != 0 or test != 0:  # a loop that costs nothing needs no trip count
+          return float("nan")
         continue
       callee = re.search(r"\b(?:to_apply|calls)=%?([^\s,}]+)", ins.attributes)
       if ins.opcode in ("call", "async-start") and callee is not None:
         count += total(callee[1])
-      elif ins.opcode.endswith("-start"):  # copy-start, all-reduce-start, ...
-        count += 2 * sum(operand_bytes)
-      elif ins.opcode == "dynamic-update-slice":  # in place: the update read, then written
-        count += 2 * operand_bytes[1] + sum(operand_bytes[2:])
-      elif ins.opcode == "dynamic-slice":  # the slice read, then written
-        count += 2 * shape_bytes(ins.shape) + sum(operand_bytes[1:])
-      else:
-        count += (shape_bytes(ins.shape, skip_workspace=ins.opcode == "custom-call")
-                  + sum(operand_bytes))
+        continue
+      count += cost(ins, shapes)
     return count
 
   return total(entry)
+
+
+def _instruction_bytes(ins: _Instruction, shapes: dict[str, str]) -> float:
+  """What one kernel reads and writes (:func:`kernel_bytes`)."""
+  if ins.opcode in _FREE_OPCODES or ins.opcode.endswith("-done"):
+    return 0.0
+  operand_bytes = [shape_bytes(shapes[o]) if o in shapes else 0.0 for o in ins.operands]
+  if ins.opcode.endswith("-start"):  # copy-start, all-reduce-start, ...
+    return 2 * sum(operand_bytes)
+  if ins.opcode == "dynamic-update-slice":  # in place: the update read, then written
+    return 2 * operand_bytes[1] + sum(operand_bytes[2:])
+  if ins.opcode == "dynamic-slice":  # the slice read, then written
+    return 2 * shape_bytes(ins.shape) + sum(operand_bytes[1:])
+  return (shape_bytes(ins.shape, skip_workspace=ins.opcode == "custom-call")
+          + sum(operand_bytes))
+
+
+def kernel_bytes(hlo_text: str) -> float:
+  """Bytes read and written by the kernels of a compiled HLO module (module docstring); NaN
+  where control flow makes it unknown.
+
+  Args:
+    hlo_text: ``compiled.as_text()`` of a jitted function.
+  """
+  return _walk(hlo_text, _instruction_bytes)
+
+
+def _dims(shape: str) -> list[int]:
+  """The dimensions of an HLO array shape (``f32[8,32]{1,0}`` -> [8, 32])."""
+  arrays = _ARRAY.findall(shape)
+  if len(arrays) != 1:
+    raise ValueError(f"expected one array shape, got {shape!r}")
+  return [int(d.removeprefix("<=")) for d in arrays[0][1].split(",") if d]
+
+
+def _attribute(attributes: str, key: str) -> str | None:
+  match = re.search(rf"\b{key}=(\{{[^}}]*\}}|[^\s,]+)", attributes)
+  return match[1].strip("{}") if match else None
+
+
+def _valid_taps(size_in: int, size_out: int, kernel: int, stride: int, pad_low: int,
+                lhs_dilation: int, rhs_dilation: int) -> int:
+  """(output position, kernel tap) pairs of one spatial dimension whose input position is a
+  real element: not padding, not a hole of a dilated input."""
+  span = (size_in - 1) * lhs_dilation
+  count = 0
+  for o in range(size_out):
+    for k in range(kernel):
+      position = o * stride + k * rhs_dilation - pad_low
+      count += 0 <= position <= span and position % lhs_dilation == 0
+  return count
+
+
+def _convolution_flops(ins: _Instruction, shapes: dict[str, str]) -> float:
+  lhs_labels, rest = _attribute(ins.attributes, "dim_labels").split("_")
+  rhs_labels, out_labels = rest.split("->")
+  lhs, rhs, out = _dims(shapes[ins.operands[0]]), _dims(shapes[ins.operands[1]]), _dims(ins.shape)
+  window = dict(item.split("=") for item in (_attribute(ins.attributes, "window") or "").split())
+  spatial = [c for c in lhs_labels if c.isdigit()]
+
+  def per_dim(key: str, default: str) -> list[str]:
+    return window.get(key, "x".join([default] * len(spatial))).split("x")
+
+  strides, pads = per_dim("stride", "1"), per_dim("pad", "0_0")
+  lhs_dilation, rhs_dilation = per_dim("lhs_dilate", "1"), per_dim("rhs_dilate", "1")
+  taps = 1
+  for i, d in enumerate(spatial):
+    taps *= _valid_taps(lhs[lhs_labels.index(d)], out[out_labels.index(d)],
+                        rhs[rhs_labels.index(d)], int(strides[i]), int(pads[i].split("_")[0]),
+                        int(lhs_dilation[i]), int(rhs_dilation[i]))
+  groups = int(_attribute(ins.attributes, "feature_group_count") or 1)
+  features_per_group = lhs[lhs_labels.index("f")] // groups
+  return 2.0 * out[out_labels.index("b")] * out[out_labels.index("f")] * taps * features_per_group
+
+
+def _instruction_flops(ins: _Instruction, shapes: dict[str, str]) -> float:
+  """Two FLOPs per multiply-add of a ``dot`` or ``convolution``; nothing for other ops."""
+  if ins.opcode == "dot":
+    contracting = _attribute(ins.attributes, "lhs_contracting_dims") or ""
+    lhs = _dims(shapes[ins.operands[0]])
+    depth = math.prod(lhs[int(d)] for d in contracting.split(",") if d)
+    return 2.0 * math.prod(_dims(ins.shape)) * depth
+  if ins.opcode == "convolution":
+    return _convolution_flops(ins, shapes)
+  return 0.0
+
+
+def matmul_flops(hlo_text: str) -> float:
+  """FLOPs of the dots and convolutions of an HLO module, two per multiply-add, counted as
+  XLA's cost analysis counts them: a convolution is charged only the kernel taps that meet a
+  real input element (not padding, not the holes of a dilated input), and a grouped one only
+  its group's input features. Other instructions count nothing. NaN where control flow makes
+  it unknown (:func:`kernel_bytes`' rules).
+
+  Args:
+    hlo_text: ``lowered.as_text(dialect="hlo")`` (before backend optimisation, whose GPU
+      convolutions are custom calls this does not count).
+  """
+  return _walk(hlo_text, _instruction_flops)
 
 
 def compiled_bytes(compiled: Any) -> float:

@@ -29,6 +29,109 @@ def test_lowered_flops_counts_a_convolution():
   assert expected <= roofline.lowered_flops(lowered) <= expected + out_positions * c_out
 
 
+
+def _xla_flops(lowered):
+  cost = lowered.cost_analysis()
+  return (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"]
+
+
+CONVOLUTIONS = [  # (stride, padding, lhs dilation, rhs dilation, feature groups)
+    ((1, 1), "VALID", (1, 1), (1, 1), 1),
+    ((2, 2), ((0, 1), (0, 1)), (1, 1), (1, 1), 1),       # the keras stride-2 padding
+    ((2, 1), ((1, 2), (2, 0)), (1, 1), (2, 1), 1),       # asymmetric, dilated kernel
+    ((1, 1), ((2, 2), (1, 1)), (2, 2), (1, 1), 1),       # dilated input (a transposed conv)
+    ((2, 2), "SAME", (1, 1), (1, 1), 6),                 # depthwise
+    ((1, 1), ((1, 1), (1, 1)), (1, 1), (1, 1), 2),       # two groups
+]
+
+
+@pytest.mark.parametrize("stride, padding, lhs_dilation, rhs_dilation, groups", CONVOLUTIONS)
+def test_matmul_flops_of_convolutions_and_their_gradients_equal_xlas_count(
+    stride, padding, lhs_dilation, rhs_dilation, groups):
+  """Independent reference: XLA:CPU's cost analysis of the same lowered module, which charges
+  a convolution only the taps that meet real input elements. The functions hold convolutions
+  alone (the gradients are a vjp with a given cotangent), so the counts must be equal."""
+  x = jnp.ones((2, 11, 9, 6))
+  w = jnp.ones((3, 2, 6 // groups, 12))
+
+  def conv(x, w):
+    return jax.lax.conv_general_dilated(x, w, stride, padding, lhs_dilation, rhs_dilation,
+                                        ("NHWC", "HWIO", "NHWC"), feature_group_count=groups)
+
+  y = jax.eval_shape(conv, x, w)
+  gradients = lambda x, w, g: jax.vjp(conv, x, w)[1](g)
+  for fn, args in ((conv, (x, w)), (gradients, (x, w, jnp.ones(y.shape, y.dtype)))):
+    lowered = jax.jit(fn).lower(*args)
+    text = lowered.as_text(dialect="hlo")
+    assert text.count(" convolution(") == (1 if fn is conv else 2)
+    assert roofline.matmul_flops(text) == _xla_flops(lowered)
+
+
+def test_matmul_flops_of_a_batched_dot_and_a_grouped_convolution_by_hand():
+  a, b = jnp.ones((3, 5, 6)), jnp.ones((3, 6, 7))
+  lowered = jax.jit(lambda a, b: jnp.einsum("bij,bjk->bik", a, b)).lower(a, b)
+  assert roofline.matmul_flops(lowered.as_text(dialect="hlo")) == 2 * 3 * 5 * 7 * 6
+  # A 3 x 3 depthwise convolution, VALID, stride 1: every output element is 9 multiply-adds.
+  depthwise = lambda x, w: jax.lax.conv_general_dilated(
+      x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=4)
+  lowered = jax.jit(depthwise).lower(jnp.ones((2, 8, 7, 4)), jnp.ones((3, 3, 1, 4)))
+  assert roofline.matmul_flops(lowered.as_text(dialect="hlo")) == 2 * (2 * 6 * 5 * 4) * 9
+
+
+def test_matmul_flops_counts_a_loop_only_when_its_trips_are_known():
+  # A lowered module's loops carry no trip count: one with a dot in it is unknown (NaN),
+  # one without a dot or convolution costs nothing whatever its trips.
+  with_dot = jax.jit(lambda a, b: jax.lax.fori_loop(0, 3, lambda i, c: c @ b, a)).lower(
+      jnp.ones((5, 5)), jnp.ones((5, 5)))
+  flops = roofline.matmul_flops(with_dot.as_text(dialect="hlo"))
+  assert flops != flops
+  elementwise_loop = lambda a, b: jax.lax.fori_loop(0, 3, lambda i, c: c * 2, a) @ b
+  lowered = jax.jit(elementwise_loop).lower(jnp.ones((5, 5)), jnp.ones((5, 5)))
+  assert roofline.matmul_flops(lowered.as_text(dialect="hlo")) == 2 * 5 * 5 * 5
+  # With XLA's annotation (a compiled module's) the body counts once per trip.
+  assert roofline.matmul_flops(DOT_LOOP) == 4 * 2 * 8 * 8 * 8
+
+
+DOT_LOOP = """HloModule m
+
+%body (p: (s32[], f32[8,8])) -> (s32[], f32[8,8]) {
+  %p = (s32[], f32[8,8]{1,0}) parameter(0)
+  %i = s32[] get-tuple-element(%p), index=0
+  %m = f32[8,8]{1,0} get-tuple-element(%p), index=1
+  %d = f32[8,8]{1,0} dot(%m, %m), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+  ROOT %t = (s32[], f32[8,8]{1,0}) tuple(%i, %d)
+}
+
+%cond (p: (s32[], f32[8,8])) -> pred[] {
+  %p = (s32[], f32[8,8]{1,0}) parameter(0)
+  %i = s32[] get-tuple-element(%p), index=0
+  %n = s32[] constant(4)
+  ROOT %lt = pred[] compare(%i, %n), direction=LT
+}
+
+ENTRY %main (x: f32[8,8]) -> (s32[], f32[8,8]) {
+  %x = f32[8,8]{1,0} parameter(0)
+  %zero = s32[] constant(0)
+  %init = (s32[], f32[8,8]{1,0}) tuple(%zero, %x)
+  ROOT %loop = (s32[], f32[8,8]{1,0}) while(%init), condition=%cond, body=%body, backend_config={"known_trip_count":{"n":"4"}}
+}
+"""
+
+
+def test_lowered_flops_falls_back_to_the_dots_and_convolutions_without_a_cost_analysis():
+  class NoCount:  # what jax 0.11's XLA:GPU lowering returned: no "flops" key
+    def __init__(self, lowered):
+      self.lowered = lowered
+
+    def cost_analysis(self):
+      return {}
+
+    def as_text(self, dialect):
+      return self.lowered.as_text(dialect=dialect)
+
+  lowered = jax.jit(jnp.matmul).lower(jnp.ones((4, 3)), jnp.ones((3, 2)))
+  assert roofline.lowered_flops(NoCount(lowered)) == 2 * 4 * 2 * 3
+
 # A module in the shape XLA:GPU prints one: a command buffer called from the entry, a cuDNN
 # custom call with its u8 workspace, data-free bitcasts, tuples and get-tuple-elements, one
 # operand printed with its shape and one after an index comment.
