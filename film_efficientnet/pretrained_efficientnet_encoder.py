@@ -35,7 +35,10 @@ RESIZE_IMPLEMENTATIONS = ("auto", "gather", "matmul")
 
 def _resize_axis(x: jax.Array, axis: int, size: int, implementation: str) -> jax.Array:
   """``x`` resized to ``size`` along ``axis`` (``x.ndim - 3`` or ``x.ndim - 2``): two gathers
-  and a weighted sum, or one matmul with the [size, x.shape[axis]] matrix of the same taps."""
+  and a weighted sum, or one matmul with the [size, x.shape[axis]] matrix of the same taps;
+  an axis already of that size is returned as it is (TF's taps there are the identity)."""
+  if x.shape[axis] == size:
+    return x
   low, high, weight = _two_taps(x.shape[axis], size)
   if implementation == "gather":
     shape = [1] * x.ndim
@@ -74,8 +77,6 @@ def resize_bilinear(images: jax.Array, height: int, width: int,
   (``benchmarks/results/policy_profile_h100.md``).
   """
   implementation = resolve_resize_implementation(implementation)
-  if images.shape[-3:-1] == (height, width):
-    return images
   x = _resize_axis(images, images.ndim - 3, height, implementation)
   return _resize_axis(x, images.ndim - 2, width, implementation)
 

@@ -8,7 +8,8 @@ A step at a small fraction of both bounds is bound by neither (launches, the hos
   (:func:`lowered_flops`), because after compilation for a GPU convolutions are cuDNN custom
   calls that the compiled module's cost analysis leaves out. Where the backend's cost analysis
   gives no count, the lowered module's dots and convolutions are counted from its HLO text
-  (:func:`matmul_flops`), as XLA counts them.
+  (:func:`matmul_flops`), as XLA counts them; there a loop or a conditional that holds neither
+  counts nothing, one that does makes the count NaN unless XLA annotated the loop's trips.
 - Bytes: :func:`kernel_bytes` reads the *compiled* program's HLO text and adds up, for every
   instruction that runs as its own kernel (a fusion, a custom call, a copy, an unfused
   convolution, ...), the bytes of its operands and of its result: what the kernel reads from
@@ -239,8 +240,8 @@ def _walk(hlo_text: str, cost: Callable[[_Instruction, dict[str, str]], float]) 
   """Sum of ``cost(instruction, shapes of its computation)`` over the instructions a call of the
   module's entry runs: a ``call`` or ``async-start`` counts its callee, a ``while`` its body
   times XLA's annotated trip count and its condition once more (NaN without one, unless
-  neither costs anything), a ``conditional`` makes the sum NaN (which branch runs is known only
-  at run time)."""
+  neither costs anything), a ``conditional`` makes the sum NaN unless none of its branches
+  costs anything (which branch runs is known only at run time)."""
   computations, entry = _computations(hlo_text)
 
   def total(name: str) -> float:
@@ -248,7 +249,12 @@ def _walk(hlo_text: str, cost: Callable[[_Instruction, dict[str, str]], float]) 
     count = 0.0
     for ins in computations[name]:
       if ins.opcode == "conditional":
-        return float("nan")
+        listed = re.search(r"\bbranch_computations=\{([^}]*)\}", ins.attributes)
+        branches = ([b.strip().lstrip("%") for b in listed[1].split(",")] if listed else
+                    re.findall(r"\b(?:true|false)_computation=%?([^\s,}]+)", ins.attributes))
+        if not branches or any(total(b) != 0 for b in branches):
+          return float("nan")  # which branch runs is known only at run time
+        continue
       if ins.opcode == "while":
         body, condition = (re.search(rf"\b{key}=%?([^\s,}}]+)", ins.attributes)[1]
                            for key in ("body", "condition"))
@@ -325,7 +331,8 @@ def _convolution_flops(ins: _Instruction, shapes: dict[str, str]) -> float:
   rhs_labels, out_labels = rest.split("->")
   lhs, rhs, out = _dims(shapes[ins.operands[0]]), _dims(shapes[ins.operands[1]]), _dims(ins.shape)
   window = dict(item.split("=") for item in (_attribute(ins.attributes, "window") or "").split())
-  spatial = [c for c in lhs_labels if c.isdigit()]
+  # The window lists spatial dimension 0, 1, ... in that order, whatever the operands' layout.
+  spatial = sorted(c for c in lhs_labels if c.isdigit())
 
   def per_dim(key: str, default: str) -> list[str]:
     return window.get(key, "x".join([default] * len(spatial))).split("x")

@@ -67,6 +67,34 @@ def test_matmul_flops_of_convolutions_and_their_gradients_equal_xlas_count(
     assert roofline.matmul_flops(text) == _xla_flops(lowered)
 
 
+@pytest.mark.parametrize("layouts, stride, padding", [
+    (("NWHC", "HWIO", "NHWC"), (2, 1), ((1, 1), (0, 0))),
+    (("NHWC", "WHIO", "NWHC"), (3, 1), ((0, 0), (2, 2))),
+    (("NCHW", "OIHW", "NCHW"), (1, 2), ((2, 0), (1, 1)))])
+def test_matmul_flops_reads_the_window_by_spatial_dimension_in_any_layout(layouts, stride,
+                                                                         padding):
+  conv = lambda x, w: jax.lax.conv_general_dilated(x, w, stride, padding,
+                                                   dimension_numbers=layouts)
+  x = jnp.ones((2, 9, 8, 3) if layouts[0] != "NCHW" else (2, 3, 9, 8))
+  w = jnp.ones({"HWIO": (3, 1, 3, 4), "WHIO": (1, 3, 3, 4), "OIHW": (4, 3, 3, 1)}[layouts[1]])
+  y = jax.eval_shape(conv, x, w)
+  gradients = lambda x, w, g: jax.vjp(conv, x, w)[1](g)
+  for fn, args in ((conv, (x, w)), (gradients, (x, w, jnp.ones(y.shape, y.dtype)))):
+    lowered = jax.jit(fn).lower(*args)
+    assert roofline.matmul_flops(lowered.as_text(dialect="hlo")) == _xla_flops(lowered)
+
+
+def test_matmul_flops_of_a_conditional_is_nan_only_if_a_branch_has_a_dot():
+  a = jnp.ones((4, 4))
+  no_dots = lambda p, a: jax.lax.cond(p, lambda a: a * 2, lambda a: a + 1, a) @ a
+  lowered = jax.jit(no_dots).lower(True, a)
+  assert " conditional(" in lowered.as_text(dialect="hlo")
+  assert roofline.matmul_flops(lowered.as_text(dialect="hlo")) == 2 * 4 * 4 * 4
+  with_dot = lambda p, a: jax.lax.cond(p, lambda a: a @ a, lambda a: a, a)
+  flops = roofline.matmul_flops(jax.jit(with_dot).lower(True, a).as_text(dialect="hlo"))
+  assert flops != flops
+
+
 def test_matmul_flops_of_a_batched_dot_and_a_grouped_convolution_by_hand():
   a, b = jnp.ones((3, 5, 6)), jnp.ones((3, 6, 7))
   lowered = jax.jit(lambda a, b: jnp.einsum("bij,bjk->bik", a, b)).lower(a, b)
