@@ -1,6 +1,7 @@
 """RT-1 policy latency on an accelerator: the cached one-pass policy against (a) re-encoding
 the whole window every step and (b) the original's 11 sequential transformer passes; plus,
-with ``--sim``, the evaluation loop's control steps/s (policy + physics + render).
+with ``--sim``, the evaluation loop's control steps/s (policy + physics + render), one row per
+``--dtypes`` value and one with a random policy.
 
 ::
 
@@ -216,9 +217,10 @@ def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iter
   return rows
 
 
-def sim_rows(config_name: str, worlds: int, steps: int):
-  """Control steps/s of the jitted evaluation scan: the policy + physics + render, and the random
-  policy (physics + render only), ``worlds`` worlds at the policy's image size."""
+def sim_rows(config_name: str, worlds: int, steps: int, dtypes=("float32",)):
+  """Control steps/s of the jitted evaluation scan: the policy computing in each of ``dtypes``
+  + physics + render, and the random policy (physics + render only), ``worlds`` worlds at the
+  policy's image size."""
   from robotics_transformer.evaluation import agents, runner
   from robotics_transformer.sim import suites
   from robotics_transformer.sim.env import ClassroomEnv, EnvConfig
@@ -227,16 +229,16 @@ def sim_rows(config_name: str, worlds: int, steps: int):
   network = models.build_network(config.model)
   variables = jax.jit(lambda r: models.init_variables(network, config.model, r))(
       jax.random.PRNGKey(0))
-  policy = SequencePolicy(config, variables)
+  policies = {dtype: SequencePolicy(config, variables, dtype=dtype) for dtype in dtypes}
   tasks = suites.BACKGROUND_TASKS
-  h, w, _ = policy.image_shape
+  h, w, _ = policies[dtypes[0]].image_shape
   emb = np.random.default_rng(0).normal(
       size=(len(unique_instructions(tasks)), specs.EMBEDDING_SIZE))
   env = ClassroomEnv(tasks, worlds, EnvConfig(height=h, width=w),
                      embeddings=emb.astype(np.float32))
   rows = []
-  for agent in (agents.policy_agent(policy, (h, w), name=f"RT-1 ({config_name})"),
-                agents.random_agent()):
+  for agent in [agents.policy_agent(policy, (h, w), name=f"RT-1 ({config_name}, {dtype})")
+                for dtype, policy in policies.items()] + [agents.random_agent()]:
     run = runner.EpisodeRunner(env, agent, steps)
     ids = np.arange(worlds) % len(tasks)
     run.run(ids, jax.random.key(0))                      # compile + warm-up
@@ -352,7 +354,8 @@ def main(argv=None) -> int:
                       args.budget_s, list(args.batch_norm), list(args.command_buffers),
                       args.profile_steps, args.profile_dir, args.roofline,
                       (args.peak_tflops, args.peak_gbps))
-  sims = sim_rows(args.config, args.num_worlds, args.sim_steps) if args.sim else []
+  sims = (sim_rows(args.config, args.num_worlds, args.sim_steps, list(args.dtypes)) if args.sim
+          else [])
   text = markdown(rows, sims, header)
   print(text)
   if args.out:

@@ -78,3 +78,12 @@ def test_profile_steps_without_a_folder_is_a_usage_error(policy_latency, capsys)
     policy_latency.main(["--profile_steps=3"])
   assert "--profile_dir: expected a folder with --profile_steps > 0, got none" in (
       capsys.readouterr().err)
+
+
+def test_the_evaluation_loop_runs_the_policy_in_the_requested_dtype(policy_latency):
+  """The loop's policy computes in the dtype asked for, not in the config's float32."""
+  pytest.importorskip("mujoco.mjx", reason="the evaluation loop needs the simulator")
+  sims = policy_latency.sim_rows("tiny", worlds=2, steps=2, dtypes=["bfloat16"])
+  assert [s["agent"] for s in sims] == ["RT-1 (tiny, bfloat16)", "random policy"]
+  assert all(s["worlds"] == 2 and s["steps"] == 2 and s["control_steps_per_s"] > 0
+             for s in sims)
