@@ -13,11 +13,13 @@ Per (dtype, batch norm, command buffers, mode, batch): p50 / p90 of the per-step
 step) and the throughput batch / p50. Before timing, the timed modes' actions are checked equal
 to the cached policy's on a short episode (the table says whether they were).
 
-Two inference levers of issue 20 are axes: ``--batch_norm=unfolded,folded`` (the EfficientNet's
-BatchNorms folded into its convolutions, ``SequencePolicy(fold_batch_norm=True)``; the table
-gives the share of the episode's action tokens equal to the unfolded policy's) and
+Three inference levers of issue 20 are axes: ``--batch_norm=unfolded,folded`` (the
+EfficientNet's BatchNorms folded into its convolutions, ``SequencePolicy(fold_batch_norm=True)``;
+the table gives the share of the episode's action tokens equal to the unfolded policy's),
 ``--command_buffers=defaults,off,all`` (XLA's CUDA-graph settings,
-``compile_options.command_buffer_options``; GPU only, XLA:CPU ignores them)::
+``compile_options.command_buffer_options``; GPU only, XLA:CPU ignores them) and
+``--parameter_cast=in_step,once`` (a bfloat16 policy's parameters cast inside every step, or once
+before the steps: ``SequencePolicy.step_variables``, what ``step`` runs, the same bits)::
 
     python benchmarks/policy_latency.py --dtypes=bfloat16 --batch_sizes=1,256 --modes=cached \\
         --batch_norm=unfolded,folded --command_buffers=defaults,off,all --out=/tmp/levers.md
@@ -64,6 +66,9 @@ from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, 
 
 MODES = ("cached", "rewindow", "sequential")
 BATCH_NORMS = ("unfolded", "folded")
+# "in_step": the parameters as stored (float32), cast inside every step; "once": the step runs
+# with ``SequencePolicy.step_variables`` (the casts done once). A float32 policy has none: "-".
+PARAMETER_CASTS = ("in_step", "once")
 
 
 def make_steppers(policy: SequencePolicy, xla_options: dict[str, str] | None = None
@@ -165,8 +170,10 @@ def bound_columns(cell, step_s: float, dtype: str, peaks: tuple[float, float]) -
 def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iters: int,
                  budget_s: float, batch_norms=("unfolded",), command_buffers=("defaults",),
                  profile_steps: int = 0, profile_dir: str | None = None,
-                 with_bounds: bool = False, peaks: tuple[float, float] = (0.0, 0.0)):
-  """One row per (dtype, batch norm, command buffers, mode, batch) (module docstring); with
+                 with_bounds: bool = False, peaks: tuple[float, float] = (0.0, 0.0),
+                 parameter_casts=("once",)):
+  """One row per (dtype, batch norm, command buffers, parameter cast, mode, batch) (module
+  docstring; ``parameter_casts``: :data:`PARAMETER_CASTS`, "-" for float32); with
   ``profile_steps`` > 0 each row also holds its ``profile`` (``StepProfile.to_dict``), with
   ``with_bounds`` its roofline figures (``peaks``: TFLOP/s and GB/s overrides, 0: by device
   kind)."""
@@ -193,10 +200,12 @@ def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iter
                 "modes_agree": agree, "tokens_as_unfolded": same}
         print(f"[{dtype} {batch_norm} {buffers}] modes agree: {agree}; tokens as unfolded: "
               f"{same}", flush=True)
-        for mode in modes:
+        casts = parameter_casts if dtype != "float32" else ("-",)
+        for cast, mode in ((c, m) for c in casts for m in modes):
+          params = policy.step_variables if cast == "once" else policy.variables
           for batch in batches if mode == "cached" else compare_batches:
-            row = dict(base, mode=mode, batch=batch)
-            cell = (steppers[mode], policy.variables, initial_carry(policy, mode, batch),
+            row = dict(base, parameters=cast, mode=mode, batch=batch)
+            cell = (steppers[mode], params, initial_carry(policy, mode, batch),
                     random_observation(policy, batch))
             try:
               t = time_mode(*cell, warmup=3, iters=iters, budget_s=budget_s)
@@ -252,11 +261,11 @@ def sim_rows(config_name: str, worlds: int, steps: int, dtypes=("float32",)):
 
 
 def markdown(rows, sims, header: str) -> str:
-  lines = [header, "", "| dtype | batch norm | command buffers | mode | batch | p50 ms | p90 ms "
-           "| obs/s | steps timed |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  lines = [header, "", "| dtype | batch norm | command buffers | parameters cast | mode | batch "
+           "| p50 ms | p90 ms | obs/s | steps timed |", "|" + " --- |" * 10]
   for r in rows:
-    lead = (f"| {r['dtype']} | {r['batch_norm']} | {r['command_buffers']} | {r['mode']} | "
-            f"{r['batch']} |")
+    lead = (f"| {r['dtype']} | {r['batch_norm']} | {r['command_buffers']} | {r['parameters']} | "
+            f"{r['mode']} | {r['batch']} |")
     if "error" in r:
       lines.append(f"{lead} {r['error']} | | | |")
     else:
@@ -274,22 +283,22 @@ def markdown(rows, sims, header: str) -> str:
                  ", ".join(f"{d} {c}: {100 * t:.1f}%" for d, c, t in folded))
   bounded = [r for r in rows if "bandwidth_bound_ms" in r]
   if bounded:
-    lines += ["", "| dtype | batch norm | command buffers | mode | batch | GFLOP/step "
-              "| peak TFLOP/s | MFU | GB/step | peak GB/s | bandwidth bound ms "
-              "| bandwidth use |", "|" + " --- |" * 12]
+    lines += ["", "| dtype | batch norm | command buffers | parameters cast | mode | batch "
+              "| GFLOP/step | peak TFLOP/s | MFU | GB/step | peak GB/s | bandwidth bound ms "
+              "| bandwidth use |", "|" + " --- |" * 13]
     num = lambda x, spec: "-" if x != x else format(x, spec)  # NaN -> "-"
     pct = lambda x, spec: "-" if x != x else format(100 * x, spec) + "%"
     for r in bounded:
       lines.append(
-          f"| {r['dtype']} | {r['batch_norm']} | {r['command_buffers']} | {r['mode']} | "
-          f"{r['batch']} | {num(r['gflop'], '.3g')} | {num(r['peak_tflops'], '.1f')} | "
+          f"| {r['dtype']} | {r['batch_norm']} | {r['command_buffers']} | {r['parameters']} | "
+          f"{r['mode']} | {r['batch']} | {num(r['gflop'], '.3g')} | {num(r['peak_tflops'], '.1f')} | "
           f"{pct(r['mfu'], '.2f')} | {num(r['gb'], '.3g')} | "
           f"{num(r['peak_gbps'], '.0f')} | {num(r['bandwidth_bound_ms'], '.3f')} | "
           f"{pct(r['bandwidth_use'], '.1f')} |")
   for r in rows:
     if "profile" in r:
-      cell = (f"{r['dtype']} {r['batch_norm']} {r['command_buffers']} {r['mode']} batch "
-              f"{r['batch']}")
+      cell = (f"{r['dtype']} {r['batch_norm']} {r['command_buffers']} parameters "
+              f"{r['parameters']} {r['mode']} batch {r['batch']}")
       lines += ["", profiling.markdown(profiling.StepProfile.from_dict(r["profile"]), cell)]
   if sims:
     lines += ["", "| evaluation loop | worlds | steps | control steps/s |", "| --- | --- | --- | --- |"]
@@ -311,6 +320,9 @@ def define_flags(fv: flags.FlagValues) -> None:
                     "BatchNorms as trained, or folded into its convolutions.", flag_values=fv)
   flags.DEFINE_list("command_buffers", ["defaults"], "defaults/off/all: XLA's command buffers "
                     "(CUDA graphs; GPU only).", flag_values=fv)
+  flags.DEFINE_list("parameter_cast", ["once"], "once/in_step: a bfloat16 policy steps with its "
+                    "parameters cast to bfloat16 once (what SequencePolicy.step runs) or as "
+                    "stored, cast inside every step.", flag_values=fv)
   flags.DEFINE_integer("iters", 100, "Timed steps per cell (at most).", lower_bound=1,
                        flag_values=fv)
   flags.DEFINE_float("budget_s", 4.0, "Timing budget per cell (seconds).", lower_bound=0.0,
@@ -339,6 +351,7 @@ def define_flags(fv: flags.FlagValues) -> None:
   cli.require_choices("modes", MODES, fv)
   cli.require_choices("batch_norm", BATCH_NORMS, fv)
   cli.require_choices("command_buffers", compile_options.COMMAND_BUFFER_CHOICES, fv)
+  cli.require_choices("parameter_cast", PARAMETER_CASTS, fv)
 
 
 def main(argv=None) -> int:
@@ -353,7 +366,7 @@ def main(argv=None) -> int:
                       [int(b) for b in args.compare_batch_sizes], modes, args.iters,
                       args.budget_s, list(args.batch_norm), list(args.command_buffers),
                       args.profile_steps, args.profile_dir, args.roofline,
-                      (args.peak_tflops, args.peak_gbps))
+                      (args.peak_tflops, args.peak_gbps), list(args.parameter_cast))
   sims = (sim_rows(args.config, args.num_worlds, args.sim_steps, list(args.dtypes)) if args.sim
           else [])
   text = markdown(rows, sims, header)

@@ -30,6 +30,7 @@ import numpy as np
 
 from robotics_transformer import models, specs
 from robotics_transformer.film_efficientnet import batch_norm_folding
+from robotics_transformer.sequence_agent import parameter_casting
 from robotics_transformer.specs import Actions, Observation, PolicyFn
 from robotics_transformer.transformer_network import NetworkState, TransformerNetwork
 
@@ -139,6 +140,24 @@ class SequencePolicy:
     self.observation_spec = specs.rt1_observation_spec(*self.image_shape[:2])
     self.action_spec = self.network.action_tokenizer.action_spec
     self._jit_apply = jax.jit(self.apply)
+    self._step_variables = None
+
+  @property
+  def step_variables(self) -> Mapping[str, Any]:
+    """What :meth:`step` and :meth:`policy_fn` run with: ``variables`` with each parameter
+    that the step only ever casts to the compute dtype stored in it
+    (``parameter_casting.cast_consumed_parameters``, computed on first use), so that the cast
+    happens once, not in every step; the same actions bit for bit. ``variables`` stays as
+    given. For a float32 policy, ``variables`` itself."""
+    if self._step_variables is None:
+      dtype = models.compute_dtype(self.config.model.dtype)
+      if dtype == jnp.float32:
+        self._step_variables = self.variables
+      else:
+        example = (self.initial_state(1), random_observation(self, 1))
+        self._step_variables = jax.device_put(parameter_casting.cast_consumed_parameters(
+            self.apply, self.variables, example, dtype))
+    return self._step_variables
 
   @property
   def time_sequence_length(self) -> int:
@@ -173,7 +192,7 @@ class SequencePolicy:
                      ) -> tuple[Actions, NetworkState, dict[str, jax.Array]]:
     """:meth:`step` plus the step's action logits and tokens."""
     self.check_observation(observation, batch_size=state["seq_idx"].shape[0])
-    return self._jit_apply(self.variables, state, observation)
+    return self._jit_apply(self.step_variables, state, observation)
 
   def step(self, state: NetworkState, observation: Observation
            ) -> tuple[Actions, NetworkState]:
@@ -188,7 +207,7 @@ class SequencePolicy:
     Args:
       image_size: (H, W) of the images the caller will pass when it is not the policy's
         (e.g. the simulator's render size); they are resized to the policy's size.
-      variables: the variables to use (default: the policy's own); pass the traced
+      variables: the variables to use (default: :attr:`step_variables`); pass the traced
         variables of an enclosing ``jit`` so they are an argument, not a compiled constant.
     """
     height, width = self.image_shape[:2]
@@ -204,7 +223,7 @@ class SequencePolicy:
              "natural_language_embedding": observation["natural_language_embedding"]}
       self.check_observation(obs)
       actions, new_state, _ = self.apply(
-          self.variables if variables is None else variables, policy_state, obs)
+          self.step_variables if variables is None else variables, policy_state, obs)
       return actions, new_state
 
     return fn

@@ -33,10 +33,21 @@ def test_one_row_per_lever_combination(rows):
 
 def test_table_names_the_levers(policy_latency, rows):
   text = policy_latency.markdown(rows, [], "header")
-  assert "| float32 | folded | off | cached | 1 |" in text
+  assert "| float32 | folded | off | - | cached | 1 |" in text
   assert "Modes cached, rewindow give identical action tokens: " in text
   assert "Folded policy's check-episode tokens equal to the unfolded policy's: " in text
   assert "float32 off: 100.0%" in text
+
+
+def test_a_bfloat16_policy_is_timed_with_its_parameters_cast_in_the_step_and_once(policy_latency):
+  rows = policy_latency.latency_rows("tiny", ["bfloat16"], [1], [1], ["cached"], iters=2,
+                                     budget_s=0.0, command_buffers=("off",),
+                                     parameter_casts=("in_step", "once"))
+  assert [(r["parameters"], r["mode"]) for r in rows] == [("in_step", "cached"),
+                                                          ("once", "cached")]
+  assert all(r["steps"] == 2 and "error" not in r for r in rows)
+  text = policy_latency.markdown(rows, [], "header")
+  assert "| bfloat16 | unfolded | off | once | cached | 1 |" in text
 
 
 def test_unknown_lever_is_a_usage_error(policy_latency, capsys):
@@ -56,7 +67,7 @@ def test_profile_steps_append_where_the_step_time_goes(policy_latency, tmp_path)
   assert profile["events_per_step"] > 100
   assert profile["trace"].startswith(str(tmp_path)) and os.path.exists(profile["trace"])
   text = policy_latency.markdown(rows, [], "header")
-  assert "float32 unfolded defaults cached batch 1: 3 traced steps" in text
+  assert "float32 unfolded defaults parameters - cached batch 1: 3 traced steps" in text
 
 
 def test_roofline_columns_follow_their_formulas(policy_latency):
@@ -70,7 +81,7 @@ def test_roofline_columns_follow_their_formulas(policy_latency):
   assert row["bandwidth_use"] == pytest.approx(row["bandwidth_bound_ms"] / row["p50_ms"])
   assert row["mfu"] == pytest.approx(row["gflop"] / 500 / (row["p50_ms"] / 1e3))
   text = policy_latency.markdown(rows, [], "header")
-  assert "| float32 | unfolded | defaults | cached | 2 | " in text.split("| bandwidth use |")[1]
+  assert "| float32 | unfolded | defaults | - | cached | 2 | " in text.split("| bandwidth use |")[1]
 
 
 def test_profile_steps_without_a_folder_is_a_usage_error(policy_latency, capsys):
