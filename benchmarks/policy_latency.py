@@ -18,8 +18,9 @@ EfficientNet's BatchNorms folded into its convolutions, ``SequencePolicy(fold_ba
 the table gives the share of the episode's action tokens equal to the unfolded policy's),
 ``--command_buffers=defaults,off,all`` (XLA's CUDA-graph settings,
 ``compile_options.command_buffer_options``; GPU only, XLA:CPU ignores them) and
-``--parameter_cast=in_step,once`` (a bfloat16 policy's parameters cast inside every step, or once
-before the steps: ``SequencePolicy.step_variables``, what ``step`` runs, the same bits)::
+``--parameter_cast=in_step,once`` (a bfloat16 policy's parameters cast inside every step, as
+``step`` runs them, or once before the steps: ``SequencePolicy.cast_variables``, the same
+bits)::
 
     python benchmarks/policy_latency.py --dtypes=bfloat16 --batch_sizes=1,256 --modes=cached \\
         --batch_norm=unfolded,folded --command_buffers=defaults,off,all --out=/tmp/levers.md
@@ -66,8 +67,8 @@ from robotics_transformer.sequence_agent.sequence_policy import SequencePolicy, 
 
 MODES = ("cached", "rewindow", "sequential")
 BATCH_NORMS = ("unfolded", "folded")
-# "in_step": the parameters as stored (float32), cast inside every step; "once": the step runs
-# with ``SequencePolicy.step_variables`` (the casts done once). A float32 policy has none: "-".
+# "in_step": the parameters as stored (float32), cast inside every step (what ``step`` runs);
+# "once": ``SequencePolicy.cast_variables``, the casts done once. A float32 policy has none: "-".
 PARAMETER_CASTS = ("in_step", "once")
 
 
@@ -171,7 +172,7 @@ def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iter
                  budget_s: float, batch_norms=("unfolded",), command_buffers=("defaults",),
                  profile_steps: int = 0, profile_dir: str | None = None,
                  with_bounds: bool = False, peaks: tuple[float, float] = (0.0, 0.0),
-                 parameter_casts=("once",)):
+                 parameter_casts=("in_step",)):
   """One row per (dtype, batch norm, command buffers, parameter cast, mode, batch) (module
   docstring; ``parameter_casts``: :data:`PARAMETER_CASTS`, "-" for float32); with
   ``profile_steps`` > 0 each row also holds its ``profile`` (``StepProfile.to_dict``), with
@@ -202,7 +203,7 @@ def latency_rows(config_name: str, dtypes, batches, compare_batches, modes, iter
               f"{same}", flush=True)
         casts = parameter_casts if dtype != "float32" else ("-",)
         for cast, mode in ((c, m) for c in casts for m in modes):
-          params = policy.step_variables if cast == "once" else policy.variables
+          params = policy.cast_variables if cast == "once" else policy.variables
           for batch in batches if mode == "cached" else compare_batches:
             row = dict(base, parameters=cast, mode=mode, batch=batch)
             cell = (steppers[mode], params, initial_carry(policy, mode, batch),
@@ -320,9 +321,10 @@ def define_flags(fv: flags.FlagValues) -> None:
                     "BatchNorms as trained, or folded into its convolutions.", flag_values=fv)
   flags.DEFINE_list("command_buffers", ["defaults"], "defaults/off/all: XLA's command buffers "
                     "(CUDA graphs; GPU only).", flag_values=fv)
-  flags.DEFINE_list("parameter_cast", ["once"], "once/in_step: a bfloat16 policy steps with its "
-                    "parameters cast to bfloat16 once (what SequencePolicy.step runs) or as "
-                    "stored, cast inside every step.", flag_values=fv)
+  flags.DEFINE_list("parameter_cast", ["in_step"], "in_step/once: a bfloat16 policy steps with "
+                    "its parameters as stored, cast inside every step (what SequencePolicy.step "
+                    "runs), or cast to bfloat16 once (SequencePolicy.cast_variables).",
+                    flag_values=fv)
   flags.DEFINE_integer("iters", 100, "Timed steps per cell (at most).", lower_bound=1,
                        flag_values=fv)
   flags.DEFINE_float("budget_s", 4.0, "Timing budget per cell (seconds).", lower_bound=0.0,

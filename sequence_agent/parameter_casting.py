@@ -8,7 +8,8 @@ bfloat16 policy step at batch 1 launches ~100 such converts among its ~720 kerne
 its kernels. :func:`cast_consumed_parameters` stores in the compute dtype exactly the leaves
 whose every use in the traced step is a cast to it, so the step computes the same values
 bit for bit (``tests/test_parameter_casting.py``); leaves used in float32 anywhere (batch-norm
-statistics, normalisation constants) stay as they are.
+statistics, normalisation constants) stay as they are. ``SequencePolicy.cast_variables`` offers
+them; whether they shorten a step depends on the backend (its docstring).
 """
 
 from __future__ import annotations

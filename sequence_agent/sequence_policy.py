@@ -140,24 +140,27 @@ class SequencePolicy:
     self.observation_spec = specs.rt1_observation_spec(*self.image_shape[:2])
     self.action_spec = self.network.action_tokenizer.action_spec
     self._jit_apply = jax.jit(self.apply)
-    self._step_variables = None
+    self._cast_variables = None
 
   @property
-  def step_variables(self) -> Mapping[str, Any]:
-    """What :meth:`step` and :meth:`policy_fn` run with: ``variables`` with each parameter
-    that the step only ever casts to the compute dtype stored in it
-    (``parameter_casting.cast_consumed_parameters``, computed on first use), so that the cast
-    happens once, not in every step; the same actions bit for bit. ``variables`` stays as
-    given. For a float32 policy, ``variables`` itself."""
-    if self._step_variables is None:
+  def cast_variables(self) -> Mapping[str, Any]:
+    """``variables`` with each parameter that the step only ever casts to the compute dtype
+    stored in it (``parameter_casting.cast_consumed_parameters``, computed on first use): pass
+    them to :meth:`apply` or :meth:`policy_fn` and the casts happen once, not in every step,
+    with the same actions bit for bit. For a float32 policy, ``variables`` itself.
+
+    An inference lever of issue 20, not the default: on this project's 2-core CPU the rt1
+    bfloat16 step at batch 1 ran 5-8% slower with them (71 fewer thunks of ~1,490);
+    ``benchmarks/policy_latency.py --parameter_cast=in_step,once`` times both."""
+    if self._cast_variables is None:
       dtype = models.compute_dtype(self.config.model.dtype)
       if dtype == jnp.float32:
-        self._step_variables = self.variables
+        self._cast_variables = self.variables
       else:
         example = (self.initial_state(1), random_observation(self, 1))
-        self._step_variables = jax.device_put(parameter_casting.cast_consumed_parameters(
+        self._cast_variables = jax.device_put(parameter_casting.cast_consumed_parameters(
             self.apply, self.variables, example, dtype))
-    return self._step_variables
+    return self._cast_variables
 
   @property
   def time_sequence_length(self) -> int:
@@ -192,7 +195,7 @@ class SequencePolicy:
                      ) -> tuple[Actions, NetworkState, dict[str, jax.Array]]:
     """:meth:`step` plus the step's action logits and tokens."""
     self.check_observation(observation, batch_size=state["seq_idx"].shape[0])
-    return self._jit_apply(self.step_variables, state, observation)
+    return self._jit_apply(self.variables, state, observation)
 
   def step(self, state: NetworkState, observation: Observation
            ) -> tuple[Actions, NetworkState]:
@@ -207,7 +210,7 @@ class SequencePolicy:
     Args:
       image_size: (H, W) of the images the caller will pass when it is not the policy's
         (e.g. the simulator's render size); they are resized to the policy's size.
-      variables: the variables to use (default: :attr:`step_variables`); pass the traced
+      variables: the variables to use (default: the policy's own); pass the traced
         variables of an enclosing ``jit`` so they are an argument, not a compiled constant.
     """
     height, width = self.image_shape[:2]
@@ -223,7 +226,7 @@ class SequencePolicy:
              "natural_language_embedding": observation["natural_language_embedding"]}
       self.check_observation(obs)
       actions, new_state, _ = self.apply(
-          self.step_variables if variables is None else variables, policy_state, obs)
+          self.variables if variables is None else variables, policy_state, obs)
       return actions, new_state
 
     return fn

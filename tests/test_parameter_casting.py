@@ -54,10 +54,10 @@ def tiny_policy():
   return SequencePolicy(config, variables, dtype="bfloat16")
 
 
-def test_the_bfloat16_policy_steps_with_cast_parameters_and_the_same_bits(tiny_policy):
+def test_the_bfloat16_policy_with_cast_parameters_gives_the_same_bits(tiny_policy):
   policy = tiny_policy
   stored = jax.tree_util.tree_leaves(policy.variables)
-  cast = jax.tree_util.tree_leaves(policy.step_variables)
+  cast = jax.tree_util.tree_leaves(policy.cast_variables)
   assert all(leaf.dtype == jnp.float32 for leaf in stored)   # the policy's own stay float32
   n_cast = sum(leaf.dtype == jnp.bfloat16 for leaf in cast)
   assert 0 < n_cast < len(cast)    # kernels cast; batch-norm statistics and the like not
@@ -66,24 +66,18 @@ def test_the_bfloat16_policy_steps_with_cast_parameters_and_the_same_bits(tiny_p
   for t in range(4):  # a few steps, so the image-token cache is read back too
     obs = random_observation(policy, 2, seed=t)
     actions_a, state_a, info_a = step(policy.variables, state_a, obs)
-    actions_b, state_b, info_b = step(policy.step_variables, state_b, obs)
+    actions_b, state_b, info_b = step(policy.cast_variables, state_b, obs)
     np.testing.assert_array_equal(np.asarray(info_a["action_logits"], np.float32),
                                   np.asarray(info_b["action_logits"], np.float32))
     for a, b in zip(jax.tree_util.tree_leaves((actions_a, state_a)),
                     jax.tree_util.tree_leaves((actions_b, state_b))):
       np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  # step() is the deployed path and runs with the cast tree.
-  actions, _ = policy.step(policy.initial_state(2), random_observation(policy, 2, seed=0))
-  expected, _, _ = step(policy.variables, policy.initial_state(2),
-                        random_observation(policy, 2, seed=0))
-  for a, b in zip(jax.tree_util.tree_leaves(actions), jax.tree_util.tree_leaves(expected)):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_a_float32_policy_steps_with_its_own_variables():
+def test_a_float32_policy_has_nothing_to_cast():
   config = configs.get_config("tiny")
   network = models.build_network(config.model)
   variables = jax.jit(lambda r: models.init_variables(network, config.model, r))(
       jax.random.PRNGKey(0))
   policy = SequencePolicy(config, variables)
-  assert policy.step_variables is policy.variables
+  assert policy.cast_variables is policy.variables

@@ -49,7 +49,7 @@ def policy_agent(policy: SequencePolicy, image_size: tuple[int, int],
     fn = policy.policy_fn(image_size=image_size, variables=params)
     return fn(agent_state, env_state.observation, rng)
 
-  return Agent(name, policy.step_variables,
+  return Agent(name, policy.variables,
                lambda params, env_state, rng: policy.initial_state(_num_worlds(env_state)),
                act)
 
