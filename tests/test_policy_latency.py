@@ -91,6 +91,7 @@ def test_profile_steps_without_a_folder_is_a_usage_error(policy_latency, capsys)
       capsys.readouterr().err)
 
 
+@pytest.mark.slow  # compiles the simulator's scan with a policy in it: ~1-2 min on 2 cores
 def test_the_evaluation_loop_runs_the_policy_in_the_requested_dtype(policy_latency):
   """The loop's policy computes in the dtype asked for, not in the config's float32."""
   pytest.importorskip("mujoco.mjx", reason="the evaluation loop needs the simulator")
