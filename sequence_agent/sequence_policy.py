@@ -19,6 +19,7 @@ images when the simulator renders at a size other than the policy's.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -140,9 +141,8 @@ class SequencePolicy:
     self.observation_spec = specs.rt1_observation_spec(*self.image_shape[:2])
     self.action_spec = self.network.action_tokenizer.action_spec
     self._jit_apply = jax.jit(self.apply)
-    self._cast_variables = None
 
-  @property
+  @functools.cached_property
   def cast_variables(self) -> Mapping[str, Any]:
     """``variables`` with each parameter that the step only ever casts to the compute dtype
     stored in it (``parameter_casting.cast_consumed_parameters``, computed on first use): pass
@@ -152,15 +152,12 @@ class SequencePolicy:
     An inference lever of issue 20, not the default: on this project's 2-core CPU the rt1
     bfloat16 step at batch 1 ran 5-8% slower with them (71 fewer thunks of ~1,490);
     ``benchmarks/policy_latency.py --parameter_cast=in_step,once`` times both."""
-    if self._cast_variables is None:
-      dtype = models.compute_dtype(self.config.model.dtype)
-      if dtype == jnp.float32:
-        self._cast_variables = self.variables
-      else:
-        example = (self.initial_state(1), random_observation(self, 1))
-        self._cast_variables = jax.device_put(parameter_casting.cast_consumed_parameters(
-            self.apply, self.variables, example, dtype))
-    return self._cast_variables
+    dtype = models.compute_dtype(self.config.model.dtype)
+    if dtype == jnp.float32:
+      return self.variables
+    example = (self.initial_state(1), random_observation(self, 1))
+    return jax.device_put(parameter_casting.cast_consumed_parameters(
+        self.apply, self.variables, example, dtype))
 
   @property
   def time_sequence_length(self) -> int:
